@@ -1,22 +1,31 @@
-"""Fused element-wise kernels for large seed batches (``BatchedFFFB(fused=True)``).
+"""Fused kernels for large seed batches (``BatchedFFFB(fused=True)``).
 
 At N = 30 seeds a flat buffer is [30, 240k] floats (29 MB): the per-step optimizer, trace and
 gradient arithmetic is ~35 passes over such buffers, memory-bound, and dominates the step. Here
-the same arithmetic is written as three functions compiled by ``torch.compile`` (inductor's C++
-backend, dynamic shapes so a batch that shrinks does not recompile), each one pass. Same math as
-the eager code in ``fffb.optim`` / ``fffb.traces`` / ``fffb.method``, but the compiler may
-contract multiply-adds and reorder rounding, so results differ from the eager path at float32
-rounding (a few ulp per step): it is a speed option, off in the single-seed agent and in the
-reproducibility mode (``ATEN_CPU_CAPABILITY=default``), where runs are compared bit for bit.
+the same arithmetic is written as two functions compiled by ``torch.compile`` (inductor's C++
+backend), each a few passes:
+
+- :func:`gradient`: the eligibility traces and the step's gradient from the two backward passes'
+  gradients, in one pass that writes ``e1``, ``e2`` and ``grad`` (fffb.traces, fffb.method);
+- :func:`td_amsprop`: the whole td-AmsProp step (fffb.optim): second moment, d-AmsGrad's max,
+  t-momentum's per-seed, per-tensor statistics and weights, first moment and parameter update.
+
+The parameter count P and the tensor layout are compiled in (static: vectorised loops); the seed
+count N is dynamic, so a batch that shrinks does not recompile. Same math as the eager code in
+``fffb.optim`` / ``fffb.traces`` / ``fffb.method``, but the compiler may contract multiply-adds and
+reorder rounding (the per-tensor sums in particular), so results differ from the eager path at
+float32 rounding (a few ulp per step): it is a speed option, off in the single-seed agent and in
+the reproducibility mode (``ATEN_CPU_CAPABILITY=default``), where runs are compared bit for bit.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 
 import torch
 
-__all__ = ["enabled_by_default", "gradient", "moments", "momentum_and_step"]
+__all__ = ["enabled_by_default", "gradient", "td_amsprop"]
 
 
 def enabled_by_default() -> bool:
@@ -27,19 +36,20 @@ def enabled_by_default() -> bool:
 
 
 def _gradient(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model: bool):
-    """g -= grad_model (traced model term); traces e1, e2 (fffb.traces); grad <- model_weight
-    grad_model - c e2. In place on g, e1, e2, grad."""
+    """g = grad(V + ln pi) (- grad L_model, traced model term); traces e1, e2 (fffb.traces);
+    grad (holding grad L_model) <- model_weight grad L_model - c e2. Writes e1, e2, grad."""
     if trace_model:
-        g.sub_(grad)
-    e1.mul_(c1).add_(g)
+        g = g - grad
+    e1.copy_(e1 * c1 + g)
     s = torch.sign(e1)
     e2.copy_(torch.maximum(e2 * c2 * s, e1.abs()) * s)
     grad.copy_(grad * model_weight + e2 * neg_coef)
 
 
-def _moments(grad, exp_avg_sq, max_exp_avg_sq, exp_avg, beta2, amsgrad, bc2_sqrt, eps,
-             use_max: bool):  # fmt: skip
-    """LaProp's second moment, d-AmsGrad's max, gv = g / denom and gv - m (fffb.optim)."""
+def _td_amsprop(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim, dof, numels,
+                beta1: float, beta2: float, amsgrad: float, bc2_sqrt, eps: float, step_size,
+                use_max: bool):  # fmt: skip
+    """One td-AmsProp step (BatchedTDAmsProp.step's eager code, same order of operations)."""
     exp_avg_sq.copy_(exp_avg_sq * beta2 + grad * grad * (1.0 - beta2))
     if use_max:
         max_exp_avg_sq.copy_(torch.maximum(max_exp_avg_sq * amsgrad, exp_avg_sq))
@@ -47,12 +57,11 @@ def _moments(grad, exp_avg_sq, max_exp_avg_sq, exp_avg, beta2, amsgrad, bc2_sqrt
     else:
         second = exp_avg_sq
     gv = grad / (second.sqrt() / bc2_sqrt + eps)
-    return gv, gv - exp_avg
-
-
-def _momentum_and_step(param, exp_avg, gv, betaw, index, step_size):
-    """exp_avg <- betaw exp_avg + (1 - betaw) gv (betaw per tensor); param += step exp_avg."""
-    b = betaw[:, index]
+    sq = torch.stack([d.square().sum(dim=1) for d in torch.split(gv - exp_avg, numels, 1)], 1)
+    wt = (dim + dof) / (sq + dof)  # t-momentum, per seed and per tensor
+    betaw = w_t / (w_t + wt)
+    w_t.copy_((w_t + wt) * beta1)
+    b = torch.cat([betaw[:, k : k + 1].expand(-1, m) for k, m in enumerate(numels)], dim=1)
     exp_avg.copy_(exp_avg * b + gv * (1.0 - b))
     param.add_(exp_avg * step_size)
 
@@ -62,20 +71,26 @@ _compiled: dict[str, object] = {}
 
 def _get(name: str, fn):
     if name not in _compiled:
-        _compiled[name] = torch.compile(fn, dynamic=True)
+        _compiled[name] = torch.compile(fn)
     return _compiled[name]
 
 
-@torch.no_grad()
-def gradient(*args):
-    return _get("gradient", _gradient)(*args)
+def _seed_dim_dynamic(*tensors: torch.Tensor) -> None:
+    for t in tensors:
+        torch._dynamo.maybe_mark_dynamic(t, 0)
 
 
 @torch.no_grad()
-def moments(*args):
-    return _get("moments", _moments)(*args)
+def gradient(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model: bool) -> None:
+    _seed_dim_dynamic(g, grad, e1, e2, c1, c2, model_weight, neg_coef)
+    _get("gradient", _gradient)(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model)
 
 
 @torch.no_grad()
-def momentum_and_step(*args):
-    return _get("momentum_and_step", _momentum_and_step)(*args)
+def td_amsprop(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim, dof,
+               numels: Sequence[int], beta1: float, beta2: float, amsgrad: float, bc2_sqrt,
+               eps: float, step_size, use_max: bool) -> None:  # fmt: skip
+    _seed_dim_dynamic(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, bc2_sqrt, step_size)
+    _get("td_amsprop", _td_amsprop)(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim,
+                                    dof, tuple(numels), beta1, beta2, amsgrad, bc2_sqrt, eps,
+                                    step_size, use_max)  # fmt: skip

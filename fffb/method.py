@@ -547,39 +547,62 @@ class BatchedFFFB:
         decay [N]. Each seed's losses touch only its own parameters, so one backward of the sum
         over seeds puts each seed's gradient in its own row."""
         cfg, grad = self.cfg, self.grad
-        grad.zero_()
         if not cfg.traces:
+            grad.zero_()
             loss_all.sum().backward()  # eq. 32 directly
             return torch.ones(self.n, dtype=torch.float64)
         # traced: g = grad(V + ln pi - L_model) (see fffb.traces); untraced: tau L_model
-        (v + log_pi).sum().backward(retain_graph=True)
-        g = grad.clone()
-        grad.zero_()
-        loss_model.sum().backward()
-        grad_model = grad
         decay = self.traces.decay(div[:, 0])
         coef64 = coef[:, 0].double()  # the scalar version's Python floats
         coef_value = delta[:, 0].double() if cfg.value_loss == "mse" else coef64
         model_weight = tau if cfg.trace_model else coef64 + tau
-        if self.fused:
+        tr = self.traces
+        e2 = tr.e2
+        if self.fused:  # per-tensor gradients copied (not accumulated) into flat buffers
             from fffb import fused
 
-            tr = self.traces
-            e2 = tr.e2
-            fused.gradient(g, grad_model, tr.e1, e2,
+            leaves = list(self.params.values())
+            g_buf, g_views, grad_views = self._gradient_buffers()
+            parts = torch.autograd.grad((v + log_pi).sum(), leaves, retain_graph=True,
+                                        allow_unused=True)  # fmt: skip
+            for view, part in zip(g_views, parts, strict=True):
+                view.zero_() if part is None else view.copy_(part)
+            parts = torch.autograd.grad(loss_model.sum(), leaves, allow_unused=True)
+            for view, part in zip(grad_views, parts, strict=True):
+                view.zero_() if part is None else view.copy_(part)
+            fused.gradient(g_buf, grad, tr.e1, e2,
                            (tr.gamma * tr.lambda1 * decay).float()[:, None],
                            (tr.gamma * tr.lambda2 * decay).float()[:, None],
                            model_weight.float()[:, None], (-coef64).float()[:, None],
                            cfg.trace_model)  # fmt: skip
         else:
+            grad.zero_()
+            (v + log_pi).sum().backward(retain_graph=True)
+            g = grad.clone()
+            grad.zero_()
+            loss_model.sum().backward()
             if cfg.trace_model:
-                g.sub_(grad_model)
-            e2 = self.traces.update(g, decay)
-            grad_model.mul_(model_weight.float()[:, None]).addcmul_(e2, (-coef64).float()[:, None])
+                g.sub_(grad)
+            e2 = tr.update(g, decay)
+            grad.mul_(model_weight.float()[:, None]).addcmul_(e2, (-coef64).float()[:, None])
+        grad_model = grad
         if cfg.value_loss == "mse":
             nv = self.n_value
             grad_model[:, :nv].addcmul_(e2[:, :nv], (coef64 - coef_value).float()[:, None])
         return decay
+
+    def _gradient_buffers(self):
+        """A scratch [N, P] buffer for the fused path's first gradient, and the per-tensor views
+        of it and of ``grad`` (rebuilt when the batch's buffers change)."""
+        key = (self.grad.data_ptr(), self.grad.shape)
+        if getattr(self, "_gbuf_key", None) != key:
+            self._gbuf = torch.empty_like(self.grad)
+            self._gbuf_views = list(
+                _views(self._gbuf, self.param_names, self.param_shapes).values()
+            )
+            self._grad_views = list(_views(self.grad, self.param_names, self.param_shapes).values())
+            self._gbuf_key = key
+        return self._gbuf, self._gbuf_views, self._grad_views
 
     # ------------------------------------------------------------------ state
     def is_finite(self, rows=None) -> np.ndarray:

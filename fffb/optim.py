@@ -233,16 +233,12 @@ class BatchedTDAmsProp:
         from fffb import fused
 
         beta1, beta2 = self.betas
-        gv, diff = fused.moments(
-            self.grad, self.exp_avg_sq, self.max_exp_avg_sq, self.exp_avg, beta2, self.amsgrad,
-            bias_correction2.sqrt().float()[:, None], self.eps, bool(self.amsgrad),
+        fused.td_amsprop(
+            self.param, self.grad, self.exp_avg_sq, self.max_exp_avg_sq, self.exp_avg, self.w_t,
+            self.dim, self.dof, self.layout.numels, beta1, beta2, self.amsgrad,
+            bias_correction2.sqrt().float()[:, None], self.eps,
+            (-self.lr / bias_correction1).float()[:, None], bool(self.amsgrad),
         )  # fmt: skip
-        sq = self.layout.segment_norm_sq(diff)
-        wt = (self.dim + self.dof) / (sq + self.dof)
-        betaw = self.w_t / (self.w_t + wt)
-        self.w_t.add_(wt).mul_(beta1)
-        step_size = (-self.lr / bias_correction1).float()[:, None]
-        fused.momentum_and_step(self.param, self.exp_avg, gv, betaw, self.layout.index, step_size)
 
     def state_dict(self) -> dict:
         return {k: getattr(self, k).clone() for k in self.STATE}

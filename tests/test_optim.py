@@ -59,3 +59,34 @@ def test_flat_params_are_views():
 def test_bad_arguments():
     with pytest.raises(ValueError, match="amsgrad must be in"):
         FlatTDAmsProp(FlatParams(_params(0)), amsgrad=1.5)
+
+
+@pytest.mark.parametrize("amsgrad", [0.0, 0.99999])
+def test_fused_batched_step_matches_the_eager_one(amsgrad):
+    """fffb.fused.td_amsprop (one compiled kernel) is BatchedTDAmsProp's eager step to float32
+    rounding, per seed and per tensor, also after the batch shrinks (no recompile per size)."""
+    pytest.importorskip("torch._inductor")
+    from fffb.optim import BatchedTDAmsProp, SegmentLayout
+
+    layout = SegmentLayout([50, 7, 300, 1])
+    gen = torch.Generator().manual_seed(0)
+    init = torch.randn(4, layout.numel, generator=gen)
+    grads = [torch.randn(4, layout.numel, generator=gen) * (1 + k) for k in range(6)]
+    out = []
+    for fused in (False, True):
+        param, grad = init.clone(), torch.zeros_like(init)
+        opt = BatchedTDAmsProp(param, grad, layout, lr=1e-2, amsgrad=amsgrad, fused=fused)
+        for g in grads:
+            grad.copy_(g)
+            opt.step()
+        out.append((param.clone(), opt.w_t.clone(), opt.exp_avg.clone()))
+    for eager, fused_ in zip(*out, strict=True):
+        assert torch.allclose(eager, fused_, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(out[0][0], init)
+    # a shrunk batch (3 of the 4 seeds) runs through the same kernel and still agrees
+    for fused in (False, True):
+        param, grad = init[:3].clone(), grads[0][:3].clone()
+        opt = BatchedTDAmsProp(param, grad, layout, lr=1e-2, amsgrad=amsgrad, fused=fused)
+        opt.step()
+        out.append(param)
+    assert torch.allclose(out[-2], out[-1], rtol=1e-5, atol=1e-6)
