@@ -83,10 +83,12 @@ def test_fused_batched_step_matches_the_eager_one(amsgrad):
     for eager, fused_ in zip(*out, strict=True):
         assert torch.allclose(eager, fused_, rtol=1e-5, atol=1e-6)
     assert not torch.equal(out[0][0], init)
-    # a shrunk batch (3 of the 4 seeds) runs through the same kernel and still agrees
+    # a shrunk batch (3 of the 4 seeds) runs through the same compiled kernel and still agrees
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     for fused in (False, True):
         param, grad = init[:3].clone(), grads[0][:3].clone()
         opt = BatchedTDAmsProp(param, grad, layout, lr=1e-2, amsgrad=amsgrad, fused=fused)
         opt.step()
         out.append(param)
     assert torch.allclose(out[-2], out[-1], rtol=1e-5, atol=1e-6)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
