@@ -37,8 +37,13 @@ Claim metrics (the ``metric`` of an ``[[expect]]`` block). A claim selects runs 
                              runs' final evaluation
 ``robustness``               mean score of ``policy`` under ``failure`` / its mean score under
                              ``relative_to`` (a failure, default ``none``) on the same runs and
-                             eval seeds, at the final evaluation
+                             eval seeds, at the final evaluation; not evaluable unless that
+                             clean score is positive (a ratio of costs reads backwards)
 ``ff_minus_fb_robustness``   robustness of ``ff`` minus robustness of ``fb`` under ``failure``
+``change``                   mean score of ``policy`` under ``failure`` minus its mean score
+                             under ``relative_to``, pairs as ``robustness``: any score sign
+``ff_minus_fb_change``       change of ``ff`` minus change of ``fb`` under ``failure`` (> 0: the
+                             FF policy loses less)
 ===========================  ===================================================================
 
 A claim whose data is missing (no such runs, no evaluations, no w) is shown as *not evaluable*

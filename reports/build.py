@@ -239,9 +239,9 @@ def _robustness_display(t: pd.DataFrame) -> pd.DataFrame:
             "clean score": clean.iloc[0] if len(clean) else float("nan"),
         }
         row.update(
-            {
-                f: fmt(v, ".2f")
-                for f, v in zip(g["failure"], g["relative"], strict=True)
+            {  # the ratio; where it is undefined (clean score not positive), the change
+                f: fmt(r, ".2f") if pd.notna(r) else ("-" if pd.isna(c) else f"{c:+.1f} (change)")
+                for f, r, c in zip(g["failure"], g["relative"], g["change"], strict=True)
                 if f != "none"
             }
         )
@@ -255,8 +255,9 @@ def _robustness(w: _Writer, s: Section) -> None:
         Text(
             "At each run's final evaluation: the mean score of each policy under each failure and "
             "its mean score without failure on the same evaluation seeds (the same initial states "
-            "and failure traces for every policy); relative = their ratio. Baselines have the "
-            "composed policy only."
+            "and failure traces for every policy); relative = their ratio. Where the clean score "
+            "is not positive (a cost, e.g. the snake's) a ratio reads backwards: the table shows "
+            "the change (score - clean score) instead. Baselines have the composed policy only."
         ),
     )
     table = tables.robustness_table(s)

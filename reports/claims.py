@@ -142,11 +142,23 @@ def _pairs(section: Section, claim: dict[str, Any], policy: str) -> pd.DataFrame
 
 def _robustness(section: Section, claim: dict[str, Any], policy: str | None = None) -> float:
     pr = _pairs(section, claim, policy or claim.get("policy") or "composed")
-    return _need(metrics.ratio_of_means(pr["score"], pr["ref"]), "the clean score is 0")
+    return _need(
+        metrics.relative_score(pr["score"], pr["ref"]),
+        "the clean score is not positive, so a ratio is meaningless: use the *_change metrics",
+    )
+
+
+def _change(section: Section, claim: dict[str, Any], policy: str | None = None) -> float:
+    pr = _pairs(section, claim, policy or claim.get("policy") or "composed")
+    return metrics.mean_change(pr["score"], pr["ref"])
 
 
 def _ff_minus_fb(section: Section, claim: dict[str, Any]) -> float:
     return _robustness(section, claim, "ff") - _robustness(section, claim, "fb")
+
+
+def _ff_minus_fb_change(section: Section, claim: dict[str, Any]) -> float:
+    return _change(section, claim, "ff") - _change(section, claim, "fb")
 
 
 def _eval_score(section: Section, claim: dict[str, Any]) -> float:
@@ -175,6 +187,8 @@ METRICS: dict[str, Callable[[Section, dict[str, Any]], float]] = {
     "eval_score": _eval_score,
     "robustness": _robustness,
     "ff_minus_fb_robustness": _ff_minus_fb,
+    "change": _change,
+    "ff_minus_fb_change": _ff_minus_fb_change,
 }
 
 

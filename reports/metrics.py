@@ -10,6 +10,8 @@ that stopped early (a diverged run). A 1-D ``scores`` array is one run's curve.
 * ``mean_band`` - per-episode mean over runs with a 95% t-interval (the figures' bands)
 * ``peak_of_mean`` - max over episodes of the across-run mean
 * ``ratio_of_means`` - mean(x) / mean(y), NaN when undefined
+* ``relative_score`` - a score relative to its clean score, NaN unless the clean score is positive
+* ``mean_change`` - mean(score - clean score), for scores of any sign
 * ``Severity``, ``severity``, ``name_severity`` - the severity of a one-layer failure
 
 IQM, bootstrap intervals and probability of improvement are rliable's (``reports._rliable``).
@@ -31,9 +33,11 @@ __all__ = [
     "Severity",
     "first_reach",
     "mean_band",
+    "mean_change",
     "name_severity",
     "peak_of_mean",
     "ratio_of_means",
+    "relative_score",
     "severity",
     "tail_mean",
     "valid",
@@ -120,6 +124,34 @@ def ratio_of_means(x: np.ndarray, y: np.ndarray) -> float:
     if not x.size or not y.size or y.mean() == 0:
         return math.nan
     return float(x.mean() / y.mean())
+
+
+def relative_score(score: np.ndarray, clean: np.ndarray) -> float:
+    """mean(score) / mean(clean) where the mean clean score is positive, else NaN: with a
+    negative clean score (a cost, the snake's) the ratio reads backwards.
+
+    >>> relative_score(np.array([450.0]), np.array([900.0]))
+    0.5
+    >>> relative_score(np.array([-3.0]), np.array([-1.0]))
+    nan
+    """
+    clean = np.asarray(clean, dtype=float)
+    if not clean.size or not clean.mean() > 0:
+        return math.nan
+    return ratio_of_means(score, clean)
+
+
+def mean_change(score: np.ndarray, clean: np.ndarray) -> float:
+    """mean(score) - mean(clean): how much a failure costs, for scores of any sign; NaN when
+    either is empty.
+
+    >>> mean_change(np.array([-3.0, -1.0]), np.array([-1.0]))
+    -1.0
+    """
+    score, clean = np.asarray(score, dtype=float), np.asarray(clean, dtype=float)
+    if not score.size or not clean.size:
+        return math.nan
+    return float(score.mean() - clean.mean())
 
 
 #: the parameter that measures a failure mode's severity (bigger is worse)

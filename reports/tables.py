@@ -200,8 +200,12 @@ def paired(
 
 def robustness_table(section: Section, relative_to: str = "none") -> pd.DataFrame:
     """Per task, method, policy and failure at the final evaluation: the mean score, the mean
-    clean score on the same eval seeds, and ``relative`` = their ratio (1: unaffected)."""
-    cols = [*_KEY, "policy", "failure", "runs", "pairs", "score", "clean_score", "relative"]
+    clean score on the same eval seeds, ``relative`` = their ratio (1: unaffected), defined only
+    where the clean score is positive (a ratio of negative scores reads backwards: a worse score
+    under failure would give a ratio above 1), and ``change`` = score - clean score (0:
+    unaffected), defined for any sign."""
+    cols = [*_KEY, "policy", "failure", "runs", "pairs", "score", "clean_score", "relative",
+            "change"]  # fmt: skip
     final = final_evals(section.evals)
     if final.empty:
         return pd.DataFrame(columns=cols)
@@ -223,7 +227,8 @@ def robustness_table(section: Section, relative_to: str = "none") -> pd.DataFram
                         "pairs": len(pr),
                         "score": pr["score"].mean(),
                         "clean_score": pr["ref"].mean(),
-                        "relative": metrics.ratio_of_means(pr["score"], pr["ref"]),
+                        "relative": metrics.relative_score(pr["score"], pr["ref"]),
+                        "change": metrics.mean_change(pr["score"], pr["ref"]),
                     }
                 )
     return pd.DataFrame(rows, columns=cols)

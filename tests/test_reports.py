@@ -295,12 +295,28 @@ def test_robustness_and_severity(built):
     assert rob.loc[("fffb", "ff", "occlusion-x"), "relative"] == pytest.approx(1801 / 2001)
     assert rob.loc[("fffb", "fb", "none"), "relative"] == 1.0
     assert rob.loc[("fffb", "composed", "delay-3"), "pairs"] == 10
+    assert rob.loc[("fffb", "composed", "delay-3"), "change"] == pytest.approx(600 - 1000)
     assert ("ac", "ff", "delay-3") not in rob.index  # baselines: composed only
     sev = tables.severity_table(section, rob.reset_index())
     curve = sev[(sev["method"] == "fffb") & (sev["policy"] == "fb")]
     assert curve["value"].tolist() == [0, 1, 3, 7]
     assert curve["relative"].tolist() == pytest.approx([1, 1601 / 2001, 801 / 2001, 201 / 2001])
     assert "occlusion-x" not in set(sev["failure"])
+
+
+def test_robustness_of_negative_scores_is_a_change_not_a_ratio(built):
+    """With costs for scores (negative, the snake's), score / clean score reads backwards: the
+    ratio is left undefined, the robustness claim says why, and the change metrics measure."""
+    proto, _, _ = built
+    section = load_section(proto)
+    section.evals["score"] -= 3000.0  # every score negative, every difference unchanged
+    rob = tables.robustness_table(section).set_index(["method", "policy", "failure"])
+    assert rob["relative"].isna().all()
+    assert rob.loc[("fffb", "fb", "delay-3"), "change"] == pytest.approx(400 - 1000)
+    with pytest.raises(claims.NotEvaluable, match="not positive"):
+        claims.measure(section, {"metric": "robustness", "policy": "ff", "failure": "delay-3"})
+    claim = {"metric": "ff_minus_fb_change", "failure": "occlusion-x"}
+    assert claims.measure(section, claim) == pytest.approx((900 - 1000) - (200 - 1000))
 
 
 def test_claims_verdicts(built):
