@@ -40,7 +40,6 @@ class SegmentLayout:
         self.numels = [int(n) for n in numels]
         self.numel = sum(self.numels)
         self.lengths = torch.tensor(self.numels)
-        self.index = torch.repeat_interleave(torch.arange(len(self.numels)), self.lengths)
 
         self.offsets = [sum(self.numels[:k]) for k in range(len(self.numels))]
 
@@ -63,7 +62,15 @@ class SegmentLayout:
 
     def expand(self, v: torch.Tensor) -> torch.Tensor:
         """[N, K] -> [N, P]: each tensor's value repeated over its elements."""
-        return torch.index_select(v, 1, self.index)
+        return torch.cat([v[:, k : k + 1].expand(-1, m) for k, m in enumerate(self.numels)], 1)
+
+    def mul_(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """x [N, P] *= each tensor's value v [N, K], in place: ``x.mul_(self.expand(v))``, the
+        same products (one row: one foreach multiply by the K float32 values, no [N, P] copy)."""
+        if x.shape[0] == 1 and x.is_contiguous():
+            torch._foreach_mul_(list(torch.split(x[0], self.numels)), v[0].tolist())
+            return x
+        return x.mul_(self.expand(v))
 
 
 class FlatParams:
@@ -224,8 +231,8 @@ class BatchedTDAmsProp:
             wt = (self.dim + self.dof) / (sq + self.dof)
             betaw = self.w_t / (self.w_t + wt)
             self.w_t.add_(wt).mul_(beta1)
-            self.exp_avg.mul_(self.layout.expand(betaw))
-            self.exp_avg.add_(gv.mul_(self.layout.expand(1.0 - betaw)))
+            self.layout.mul_(self.exp_avg, betaw)
+            self.exp_avg.add_(self.layout.mul_(gv, 1.0 - betaw))
         step_size = (-self.lr / bias_correction1).float()[:, None]
         self.param.addcmul_(self.exp_avg, step_size)
 

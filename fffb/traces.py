@@ -145,8 +145,8 @@ class BatchedTSoft:
         mean_ratio = self.layout.segment_sum(ratio) / self.counts
         w = (self.nu + 1.0) / (self.nu + mean_ratio)
         rate = w / (self.weight_sum + w)
-        theta_bar.add_(diff.mul_(self.layout.expand(rate)))
-        delta_sq.mul_(self.layout.expand(w))
+        theta_bar.add_(self.layout.mul_(diff, rate))
+        self.layout.mul_(delta_sq, w)
         self.sigma2.mul_(1.0 - self.tau).add_(delta_sq, alpha=self.tau)
         self.weight_sum.add_(w).mul_(1.0 - self.tau)
 
