@@ -37,7 +37,7 @@ from protocols import store
 from protocols.spec import Protocol
 from protocols.train import RunSpec, train_run
 
-__all__ = ["PlannedRun", "Summary", "expand", "plan_groups", "run", "status"]
+__all__ = ["PlannedRun", "Summary", "expand", "plan_groups", "progress", "run", "status"]
 
 #: the largest batch of seeds one worker trains (memory and the batch's longest run)
 GROUP_SIZE = 32
@@ -387,6 +387,27 @@ def _drain_ray(events: Any, prog: _Progress) -> None:
         kind, *payload = events.get()
         if kind == "episode":
             prog.episode(*payload)
+
+
+def progress(run_dir: Path) -> str:
+    """One line on how far a run has come, from its store files only: task, method, seed and the
+    training episodes saved (written at every checkpoint, so a running run is up to
+    ``checkpoint_every`` episodes ahead of it), with the mean score of the last ones saved."""
+    import json
+
+    import pandas as pd
+
+    run = json.loads((Path(run_dir) / store.SPEC).read_text()).get("run", {})
+    text = f"{run.get('task')} {run.get('method')} seed {run.get('seed')}: "
+    file = Path(run_dir) / store.EPISODES
+    if not file.exists():
+        return text + f"0/{run.get('episodes')} episodes saved"
+    scores = pd.read_parquet(file, columns=["score"])["score"]
+    window = scores.tail(30)
+    return (
+        text + f"{len(scores)}/{run.get('episodes')} episodes saved, "
+        f"mean score of the last {len(window)}: {window.mean():.1f}"
+    )
 
 
 def status(results_dir: Path) -> dict[str, list[Path]]:

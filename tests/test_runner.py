@@ -278,3 +278,22 @@ def test_stale_temp_files_of_a_killed_write_are_removed_on_restart(tmp_path):
     train_run(spec_, run_dir)
     assert not stale.exists()
     assert store.is_done(run_dir) and (run_dir / store.EPISODES).exists()
+
+
+def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
+    """`fffb status` lists each incomplete run with its task, method, seed, the episodes saved so
+    far and their recent mean score, read from the store alone."""
+    import pandas as pd
+
+    run_dir = tmp_path / "p" / "abc123"
+    run = {"task": "cartpole-bullet", "method": "lstm", "seed": 2, "episodes": 300}
+    store.write_json(run_dir / store.SPEC, {"run": run, "run_id": "abc123"})
+    assert runner.progress(run_dir) == "cartpole-bullet lstm seed 2: 0/300 episodes saved"
+    scores = [10.0] * 20 + [100.0] * 30
+    store.write_parquet(run_dir / store.EPISODES, pd.DataFrame({"score": scores}))
+    line = "cartpole-bullet lstm seed 2: 50/300 episodes saved, mean score of the last 30: 100.0"
+    assert runner.progress(run_dir) == line
+    out = fffb("status", str(tmp_path / "p"))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "1 runs: 0 done, 1 incomplete, 0 failed" in out.stdout
+    assert f"incomplete: {run_dir} ({line})" in out.stdout
