@@ -28,6 +28,7 @@ import traceback
 from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
+from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import Any
 
@@ -318,14 +319,52 @@ class _Item(list):
     batched = False
 
 
+def _die_with_parent(parent: int) -> None:
+    """Make this worker process end when the runner that started it ends, however it ends.
+
+    Without it, a runner killed on its own (``kill PID``, a scheduler's SIGTERM to the main
+    process) leaves its workers training as orphans, still writing their runs; a restarted sweep
+    would then train the same run twice at once. Linux: the kernel sends SIGKILL on the parent's
+    death (``PR_SET_PDEATHSIG``); elsewhere a daemon thread polls the parent pid once a second.
+    Killing a worker mid-run loses nothing: store writes are atomic, runs resume from their
+    checkpoint."""
+    import signal
+    import sys
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0) == 0:
+            if os.getppid() != parent:  # the runner died before the call
+                os._exit(1)
+            return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
 def _run_local(items: list[list[PlannedRun]], workers: int, prog: _Progress) -> list[dict]:
     if not items:
         return []
     ctx = mp.get_context("spawn")  # no forked torch / pybullet state in the workers
     results = []
-    with ctx.Manager() as manager:
+    manager = SyncManager(ctx=ctx)  # the event queue's server process: it ends with us too
+    manager.start(_die_with_parent, (os.getpid(),))
+    with manager:
         events = manager.Queue()
-        with ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(items)),
+            mp_context=ctx,
+            initializer=_die_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             pending = {_submit(pool.submit, item, events) for item in items}
             while pending:
                 finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)

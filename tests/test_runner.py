@@ -119,6 +119,54 @@ def test_sigkill_mid_sweep_then_resume(tmp_path):
     check_store(root, spec.load(SMOKE))
 
 
+def _children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid``, from /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_end_when_the_runner_is_killed_alone(tmp_path):
+    """SIGKILL to the runner process only (not its group): its workers and the event queue's
+    server end too, instead of training on as orphans that a restarted sweep would race."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fffb.cli", "run", str(SMOKE), "--out", str(tmp_path),
+         "--workers", "1", "--quiet"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not list(tmp_path.glob("smoke/*/spec.json")):
+            time.sleep(0.05)
+        children = _children(proc.pid)
+        assert len(children) >= 2, children  # the pool's worker and the manager, at least
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 20
+        while time.time() < deadline and any(_alive(c) for c in children):
+            time.sleep(0.1)
+        assert not [c for c in children if _alive(c)]
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def test_resume_from_checkpoint_matches_uninterrupted(tmp_path):
     kwargs = dict(
         task="cartpole-bullet",
