@@ -518,11 +518,15 @@ class BatchedFFFB:
             if bool(same.any()):
                 base = self.base
                 w_d = w.detach()
-                full = (w_d * dist.kl_approx(fb, dist.student_t(base["fb_df"], base["fb_loc"],
-                                                                 base["fb_scale"]))
-                        + (1.0 - w_d) * dist.kl_approx(ff, dist.student_t(
-                            base["ff_df"], base["ff_loc"], base["ff_scale"]))
-                        + 0.5 * (v.detach() - base["v"]).square())  # fmt: skip
+                # a statistic, no gradient: with a graph, the traces' divergence accumulator
+                # (D += div) chained every step's graph to the next, a leak of ~20 kB per
+                # seed-step that no backward ever freed
+                with torch.no_grad():
+                    full = (w_d * dist.kl_approx(fb, dist.student_t(base["fb_df"], base["fb_loc"],
+                                                                     base["fb_scale"]))
+                            + (1.0 - w_d) * dist.kl_approx(ff, dist.student_t(
+                                base["ff_df"], base["ff_loc"], base["ff_scale"]))
+                            + 0.5 * (v.detach() - base["v"]).square())  # fmt: skip
                 div = torch.where(same[:, None], full, 0.0)
         decay = self._apply_gradient(v, log_pi, loss_model, loss_all, delta, coef, tau64, div)
 

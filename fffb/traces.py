@@ -60,7 +60,7 @@ class BatchedTraces:
 
     def decay(self, div: torch.Tensor) -> torch.Tensor:
         """Accumulate per-seed divergences [N] and return the decay factors exp(-kappa D) [N]."""
-        self.divergence += div.double().clamp_min(0.0)
+        self.divergence += div.detach().double().clamp_min(0.0)  # a statistic: never a graph
         factor = torch.exp(-self.kappa * self.divergence)
         self.divergence *= factor
         return factor

@@ -205,6 +205,18 @@ def _step(core, t, live=None):
                         np.zeros(core.n, bool), live=live)  # fmt: skip
 
 
+def test_no_state_tensor_keeps_a_graph_between_steps():
+    """Every tensor the agent carries from one step to the next is plain data: a graph kept in
+    one (the traces' divergence accumulator once was) chains every step's graph to the next and
+    leaks memory for the whole run (~20 kB per seed-step: 10 GB per worker in an hour)."""
+    core = BatchedFFFB(5, LOW, HIGH, [0, 1])
+    for t in range(6):
+        _step(core, t)
+    assert core.traces.divergence.abs().sum() > 0  # the divergence was computed
+    kept = {k: v.grad_fn for k, v in core._state_tensors().items() if v.grad_fn is not None}
+    assert not kept
+
+
 def test_dead_seeds_do_not_change():
     core = BatchedFFFB(5, LOW, HIGH, [0, 1, 2])
     for t in range(4):
