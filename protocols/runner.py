@@ -226,6 +226,7 @@ class _Progress:
             planned = self.by_dir[run_dir]
             bar = self.tqdm(
                 total=planned.spec.episodes,
+                initial=episode,  # a resumed run: rate and ETA count this session's episodes
                 desc=planned.label,
                 unit="ep",
                 leave=False,

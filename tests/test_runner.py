@@ -345,3 +345,19 @@ def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "1 runs: 0 done, 1 incomplete, 0 failed" in out.stdout
     assert f"incomplete: {run_dir} ({line})" in out.stdout
+
+
+def test_progress_bar_of_a_resumed_run_counts_only_this_sessions_episodes():
+    """A run resumed at episode 200 starts its bar there, so the rate (and the ETA) is not the
+    200 earlier episodes divided by this session's seconds."""
+    from types import SimpleNamespace
+
+    planned = SimpleNamespace(run_dir=Path("/r"), spec=SimpleNamespace(episodes=300), label="r")
+    prog = runner._Progress([planned], 0, enabled=True)
+    try:
+        prog.episode("/r", 200, 5.0, 0.5)
+        prog.episode("/r", 201, 5.0, 0.5)
+        bar = prog.bars["/r"].format_dict
+        assert (bar["n"], bar["initial"], bar["total"]) == (202, 200, 300)
+    finally:
+        prog.close()
