@@ -227,7 +227,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     print(f"{root}: {total} runs: " + ", ".join(f"{len(v)} {k}" for k, v in groups.items()))
     for kind in ("incomplete", "failed"):
         for run_dir in groups[kind]:
-            print(f"  {kind}: {run_dir} ({runner.progress(run_dir)})")
+            print(f"  {kind}: {run_dir} ({runner.progress_line(run_dir)})")
     return 0
 
 

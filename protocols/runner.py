@@ -38,7 +38,7 @@ from protocols import store
 from protocols.spec import Protocol
 from protocols.train import RunSpec, train_run
 
-__all__ = ["PlannedRun", "Summary", "expand", "plan_groups", "progress", "run", "status"]
+__all__ = ["PlannedRun", "Summary", "expand", "plan_groups", "progress_line", "run", "status"]
 
 #: the largest batch of seeds one worker trains (memory and the batch's longest run)
 GROUP_SIZE = 32
@@ -429,7 +429,7 @@ def _drain_ray(events: Any, prog: _Progress) -> None:
             prog.episode(*payload)
 
 
-def progress(run_dir: Path) -> str:
+def progress_line(run_dir: Path) -> str:
     """One line on how far a run has come, from its store files only: task, method, seed and the
     training episodes saved (written at every checkpoint, so a running run is up to
     ``checkpoint_every`` episodes ahead of it), with the mean score of the last ones saved."""

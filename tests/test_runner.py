@@ -336,11 +336,11 @@ def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
     run_dir = tmp_path / "p" / "abc123"
     run = {"task": "cartpole-bullet", "method": "lstm", "seed": 2, "episodes": 300}
     store.write_json(run_dir / store.SPEC, {"run": run, "run_id": "abc123"})
-    assert runner.progress(run_dir) == "cartpole-bullet lstm seed 2: 0/300 episodes saved"
+    assert runner.progress_line(run_dir) == "cartpole-bullet lstm seed 2: 0/300 episodes saved"
     scores = [10.0] * 20 + [100.0] * 30
     store.write_parquet(run_dir / store.EPISODES, pd.DataFrame({"score": scores}))
     line = "cartpole-bullet lstm seed 2: 50/300 episodes saved, mean score of the last 30: 100.0"
-    assert runner.progress(run_dir) == line
+    assert runner.progress_line(run_dir) == line
     out = fffb("status", str(tmp_path / "p"))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "1 runs: 0 done, 1 incomplete, 0 failed" in out.stdout
