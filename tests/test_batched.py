@@ -208,7 +208,8 @@ def _step(core, t, live=None):
 def test_no_state_tensor_keeps_a_graph_between_steps():
     """Every tensor the agent carries from one step to the next is plain data: a graph kept in
     one (the traces' divergence accumulator once was) chains every step's graph to the next and
-    leaks memory for the whole run (~20 kB per seed-step: 10 GB per worker in an hour)."""
+    leaks memory for the whole run (~20 kB per seed-step: 10 GB per worker of 5 seeds in 85
+    minutes)."""
     core = BatchedFFFB(5, LOW, HIGH, [0, 1])
     for t in range(6):
         _step(core, t)

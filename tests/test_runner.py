@@ -331,8 +331,6 @@ def test_stale_temp_files_of_a_killed_write_are_removed_on_restart(tmp_path):
 def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
     """`fffb status` lists each incomplete run with its task, method, seed, the episodes saved so
     far and their recent mean score, read from the store alone."""
-    import pandas as pd
-
     run_dir = tmp_path / "p" / "abc123"
     run = {"task": "cartpole-bullet", "method": "lstm", "seed": 2, "episodes": 300}
     store.write_json(run_dir / store.SPEC, {"run": run, "run_id": "abc123"})
