@@ -151,7 +151,7 @@ class LSTMConfig(ActorCriticConfig):
     """The LSTM's learning rate is lr * this (the heads keep lr). The trunk feeds both heads in
     every state and, through the window, at K steps at once; at the full lr its updates ran away
     once the policy had sharpened, and at lr * 0.1 (the default until 2026-12-16) 2 of 3
-    cart-pole seeds still collapsed after balancing; at lr * 0.01 both stayed balanced to episode
+    cart-pole seeds still collapsed after balancing; at lr * 0.01 all 3 ended balanced at episode
     300 (baselines/README.md). 1.0: one lr for all."""
     forget_bias: float = 1.0
     """Added to the LSTM's forget-gate bias at initialisation (Gers et al. 2000; Jozefowicz et al.
