@@ -77,27 +77,23 @@ def test_smoke_protocol_end_to_end(tmp_path):
     assert "4 done, 0 incomplete, 0 failed" in status.stdout
 
 
-def test_sigkill_mid_sweep_then_resume(tmp_path):
-    """Kill the runner (and its workers) with SIGKILL mid-sweep; a second run finishes every run
-    exactly once, without touching the runs that were already done."""
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "fffb.cli",
-            "run",
-            str(SMOKE),
-            "--out",
-            str(tmp_path),
-            "--workers",
-            "1",
-            "--quiet",
-        ],
+def _start_smoke_sweep(tmp_path: Path) -> subprocess.Popen:
+    """`fffb run` of the smoke protocol with one worker, in its own session (so a test can kill
+    the runner alone or its whole group)."""
+    cmd = [sys.executable, "-m", "fffb.cli", "run", str(SMOKE), "--out", str(tmp_path)]
+    return subprocess.Popen(
+        [*cmd, "--workers", "1", "--quiet"],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
+
+
+def test_sigkill_mid_sweep_then_resume(tmp_path):
+    """Kill the runner (and its workers) with SIGKILL mid-sweep; a second run finishes every run
+    exactly once, without touching the runs that were already done."""
+    proc = _start_smoke_sweep(tmp_path)
     root = tmp_path / "smoke"
     deadline = time.time() + 300
     # wait until one run is done and another one has started (mid-sweep)
@@ -143,11 +139,7 @@ def _alive(pid: int) -> bool:
 def test_workers_end_when_the_runner_is_killed_alone(tmp_path):
     """SIGKILL to the runner process only (not its group): its workers and the event queue's
     server end too, instead of training on as orphans that a restarted sweep would race."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fffb.cli", "run", str(SMOKE), "--out", str(tmp_path),
-         "--workers", "1", "--quiet"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-    )  # fmt: skip
+    proc = _start_smoke_sweep(tmp_path)
     try:
         deadline = time.time() + 300
         while time.time() < deadline and not list(tmp_path.glob("smoke/*/spec.json")):
