@@ -224,9 +224,12 @@ class _Progress:
         bar = self.bars.get(run_dir)
         if bar is None:
             planned = self.by_dir[run_dir]
+            # The bar starts at the first episode reported, which ended before the bar existed:
+            # counting it in the rate would divide it by ~0 s (the first tick showed ~1e5 ep/s).
+            # ``initial`` also keeps a resumed run's earlier episodes out of rate and ETA.
             bar = self.tqdm(
                 total=planned.spec.episodes,
-                initial=episode,  # a resumed run: rate and ETA count this session's episodes
+                initial=episode + 1,
                 desc=planned.label,
                 unit="ep",
                 leave=False,

@@ -339,15 +339,17 @@ def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
 
 def test_progress_bar_of_a_resumed_run_counts_only_this_sessions_episodes():
     """A run resumed at episode 200 starts its bar there, so the rate (and the ETA) is not the
-    200 earlier episodes divided by this session's seconds."""
+    200 earlier episodes divided by this session's seconds; nor is the first episode reported
+    (it ended before the bar existed) divided by the bar's ~0 s of age."""
     from types import SimpleNamespace
 
     planned = SimpleNamespace(run_dir=Path("/r"), spec=SimpleNamespace(episodes=300), label="r")
     prog = runner._Progress([planned], 0, enabled=True)
     try:
         prog.episode("/r", 200, 5.0, 0.5)
+        assert "?ep/s" in str(prog.bars["/r"])  # no rate from one episode of unknown length
         prog.episode("/r", 201, 5.0, 0.5)
         bar = prog.bars["/r"].format_dict
-        assert (bar["n"], bar["initial"], bar["total"]) == (202, 200, 300)
+        assert (bar["n"], bar["initial"], bar["total"]) == (202, 201, 300)
     finally:
         prog.close()
