@@ -179,6 +179,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{protocol.episodes} episodes) -> {root}"
     )
     store_protocol(protocol, root)  # first: a report of partial results knows the claims
+    from protocols.train import StaleRunError
+
     try:
         summary = runner.run(
             planned,
@@ -188,7 +190,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             batch=not args.no_batch,
         )
-    except RuntimeError as err:  # e.g. the Ray backend without ray installed
+    except (RuntimeError, StaleRunError) as err:  # e.g. Ray absent; a run of an older config
         raise UsageError(str(err)) from None
     print(
         f"done {summary.done}, skipped (already done) {summary.skipped}, failed "

@@ -41,6 +41,8 @@ from protocols.train import (
     episode_seed,
     eval_seed,
     make_env,
+    record_session,
+    resume_point,
 )
 
 __all__ = ["group_key", "train_group"]
@@ -117,6 +119,8 @@ def train_group(
     outs = [Path(d) for d in run_dirs]
     for out in outs:
         store.prepare_run_dir(out)
+    # every run's checkpoint (or None) before anything is built: a stale run fails fast
+    checkpoints = [resume_point(out, spec) for out, spec in zip(outs, specs, strict=True)]
     envs = [make_env(spec) for spec in specs]
     if fused is None:
         fused = n >= FUSED_MIN_SEEDS and fused_kernels.enabled_by_default()
@@ -133,20 +137,13 @@ def train_group(
     rows: list[list[dict[str, Any]]] = [[] for _ in specs]
     eval_rows: list[list[dict[str, Any]]] = [[] for _ in specs]
     episode = [0] * n
-    for i, (spec, out) in enumerate(zip(specs, outs, strict=True)):
-        checkpoint = out / CHECKPOINT
-        if checkpoint.exists() and (out / store.SPEC).exists():
-            previous = json.loads((out / store.SPEC).read_text())
-            if previous.get("run_id") == spec.run_id:
-                state = torch.load(checkpoint, weights_only=True)
-                core.load_seed_state(i, state["agent"])
-                rows[i], eval_rows[i] = list(state["rows"]), list(state["eval_rows"])
-                episode[i] = int(state["episode"])
-        if episode[i] == 0:
-            store.write_json(
-                out / store.SPEC,
-                {"run_id": spec.run_id, "run": spec.to_dict(), **store.provenance()},
-            )
+    for i, (out, checkpoint) in enumerate(zip(outs, checkpoints, strict=True)):
+        if checkpoint is not None:
+            state = torch.load(checkpoint, weights_only=True)
+            core.load_seed_state(i, state["agent"])
+            rows[i], eval_rows[i] = list(state["rows"]), list(state["eval_rows"])
+            episode[i] = int(state["episode"])
+        record_session(out, specs[i], episode[i])
     finished = [False] * n  # done (or diverged): written and marked done
     stopped = [False] * n  # reached stop_after: left for a resume
     diverged = [False] * n

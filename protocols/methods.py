@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -50,6 +51,7 @@ class MethodSpec:
     description: str
     config_fields: tuple[str, ...] | None  # valid override names; None = the factory checks
     defaults: Mapping[str, Any]  # overrides applied before the user's (the ablation's change)
+    config_class: type | None = None  # the dataclass the factory builds (see resolved_config)
 
 
 _REGISTRY: dict[str, MethodSpec] = {}
@@ -64,15 +66,21 @@ def register(
     description: str,
     config_fields: Iterable[str] | None = None,
     defaults: Mapping[str, Any] | None = None,
+    config_class: type | None = None,
 ) -> MethodSpec:
-    """Add a method. ``modes`` must include "composed"; a duplicate name is an error."""
+    """Add a method. ``modes`` must include "composed"; a duplicate name is an error.
+    ``config_class``: the dataclass the factory builds from ``defaults`` and the overrides (its
+    fields are then the valid overrides unless ``config_fields`` says otherwise); with it, every
+    run records its method's full configuration, defaults included (:func:`resolved_config`)."""
     if name in _REGISTRY:
         raise ValueError(f"method {name!r} is already registered")
     modes = tuple(modes)
     if "composed" not in modes:
         raise ValueError(f"modes must include 'composed', got {modes!r}")
+    if config_fields is None and config_class is not None:
+        config_fields = [f.name for f in dataclasses.fields(config_class)]
     fields = None if config_fields is None else tuple(config_fields)
-    spec = MethodSpec(name, factory, modes, description, fields, dict(defaults or {}))
+    spec = MethodSpec(name, factory, modes, description, fields, dict(defaults or {}), config_class)
     if fields is not None:
         _check_fields(spec, spec.defaults)
     _REGISTRY[name] = spec
@@ -143,6 +151,20 @@ def check_overrides(name: str, overrides: Mapping[str, Any]) -> None:
         FFFBConfig(**{**spec.defaults, **overrides})
 
 
+def resolved_config(name: str, overrides: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The full configuration ``make(name, ..., **overrides)`` builds, defaults included, as a
+    JSON-able dict; None for a method registered without a ``config_class``.
+
+    A run's id hashes only the overrides its protocol gives, so a changed default would
+    otherwise go unnoticed by a store that already holds the run (see ``protocols.train``)."""
+    spec = _spec(name)
+    if spec.config_class is None:
+        return None
+    _check_fields(spec, overrides)
+    config = spec.config_class(**{**spec.defaults, **overrides})
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
 def make(name: str, observation_space: Any, action_space: Any, seed: int = 0, **overrides) -> Agent:
     """Build ``name`` for gymnasium-style Box spaces (anything with shape, low, high)."""
     spec = _spec(name)
@@ -197,4 +219,4 @@ for _name, _description, _defaults in (
     ("fffb-mse-value", "ablation: value loss 0.5 delta^2 (eq. 2)", {"value_loss": "mse"}),
 ):
     register(_name, _fffb_factory, modes=_FFFB_MODES, description=_description,
-             config_fields=_FIELDS, defaults=_defaults)  # fmt: skip
+             config_fields=_FIELDS, defaults=_defaults, config_class=FFFBConfig)  # fmt: skip

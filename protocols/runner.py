@@ -278,6 +278,7 @@ def run(
     """Run every planned run that is not ``done`` yet (batched by group unless ``batch`` is
     False; see the module docstring)."""
     planned = list(planned)
+    _refuse_stale(planned)
     todo = [p for p in planned if not store.is_done(p.run_dir)]
     summary = Summary(skipped=len(planned) - len(todo))
     start = time.perf_counter()
@@ -302,6 +303,21 @@ def run(
         prog.close()
     summary.wall_s = time.perf_counter() - start
     return summary
+
+
+def _refuse_stale(planned: list[PlannedRun]) -> None:
+    """Stop before anything runs if a stored run (done or resumable) was trained under another
+    method configuration than the one its spec builds now (see ``protocols.train.check_config``)."""
+    from protocols.train import StaleRunError, check_config
+
+    stale = []
+    for p in planned:
+        try:
+            check_config(p.run_dir, p.spec)
+        except StaleRunError as err:
+            stale.append(str(err))
+    if stale:
+        raise StaleRunError(f"{len(stale)} stored run(s) are stale:\n" + "\n".join(stale))
 
 
 def _submit(submit, item: list[PlannedRun], events: Any):

@@ -31,7 +31,9 @@ from protocols import failures, methods, store
 __all__ = [
     "RunResult",
     "RunSpec",
+    "StaleRunError",
     "agent_seed",
+    "check_config",
     "episode_seed",
     "eval_seed",
     "evaluate",
@@ -140,6 +142,81 @@ def method_overrides(spec: RunSpec) -> dict[str, Any]:
         limit = spec.max_episode_steps or tasks.get(spec.task).max_episode_steps
         overrides.setdefault("max_episode_steps", limit)
     return overrides
+
+
+def run_config(spec: RunSpec) -> dict[str, Any] | None:
+    """The method's full configuration for ``spec``, defaults included (None for a method
+    registered without a config class), as ``spec.json`` records it."""
+    return methods.resolved_config(spec.method, method_overrides(spec))
+
+
+class StaleRunError(ValueError):
+    """A stored run was trained under another configuration than the one its spec builds now."""
+
+
+def check_config(run_dir: Path, spec: RunSpec) -> None:
+    """Raise :class:`StaleRunError` if ``run_dir`` holds ``spec``'s run trained (in any of its
+    sessions) under a method configuration other than the one ``spec`` builds today.
+
+    The run id hashes the protocol's overrides, not the defaults, so after a default changes
+    (e.g. ``lstm_lr_scale``) a store's old run still carries the id the protocol expects: skipped
+    as done or resumed from its checkpoint, it would mix two configurations silently. Runs stored
+    before configurations were recorded carry none and are not checked."""
+    import json
+
+    path = Path(run_dir) / store.SPEC
+    if not path.exists():
+        return
+    previous = json.loads(path.read_text())
+    now = run_config(spec)
+    if now is None or previous.get("run_id") != spec.run_id:
+        return
+    recorded = [previous.get("config")] + [r.get("config") for r in previous.get("resumed", [])]
+    for old in recorded:
+        if old is None or old == now:
+            continue
+        changed = ", ".join(
+            f"{k}: {old.get(k)!r} then, {now.get(k)!r} now"
+            for k in sorted(set(old) | set(now))
+            if old.get(k) != now.get(k)
+        )
+        raise StaleRunError(
+            f"{run_dir} ({spec.task} {spec.method} seed {spec.seed}) was trained under another "
+            f"{spec.method} configuration than this code builds ({changed}); its run id covers "
+            "only the protocol's overrides, so it would pass for this run. Delete the run "
+            "directory to train it under the current configuration, or write to a new store "
+            "(--out)."
+        )
+
+
+def resume_point(out: Path, spec: RunSpec) -> Path | None:
+    """The checkpoint to resume ``spec``'s run from (None: start afresh); raises
+    :class:`StaleRunError` for a run stored under another configuration."""
+    import json
+
+    checkpoint = Path(out) / CHECKPOINT
+    if not (checkpoint.exists() and (Path(out) / store.SPEC).exists()):
+        return None
+    if json.loads((Path(out) / store.SPEC).read_text()).get("run_id") != spec.run_id:
+        return None
+    check_config(out, spec)
+    return checkpoint
+
+
+def record_session(out: Path, spec: RunSpec, start_episode: int) -> None:
+    """Write ``spec.json`` for a run starting at episode 0, or append this session (its
+    configuration, commit and versions) to ``resumed`` for a run resumed at ``start_episode``,
+    so a report can tell which code trained which episodes."""
+    import json
+
+    session = {"config": run_config(spec), **store.provenance()}
+    path = Path(out) / store.SPEC
+    if start_episode == 0:
+        store.write_json(path, {"run_id": spec.run_id, "run": spec.to_dict(), **session})
+        return
+    spec_file = json.loads(path.read_text())
+    spec_file.setdefault("resumed", []).append({"episode": start_episode, **session})
+    store.write_json(path, spec_file)
 
 
 def make_env(spec: RunSpec):
@@ -268,8 +345,7 @@ def train_run(
     torch.set_num_threads(1)
     out = Path(out)
     store.prepare_run_dir(out)
-    run = spec.to_dict()
-    spec_file = {"run_id": spec.run_id, "run": run, **store.provenance()}
+    checkpoint = resume_point(out, spec)  # before anything is built: a stale run fails fast
     env = make_env(spec)
     agent = methods.make(
         spec.method,
@@ -290,18 +366,12 @@ def train_run(
     rows: list[dict[str, Any]] = []
     eval_rows: list[dict[str, Any]] = []
     start_episode = 0
-    checkpoint = out / CHECKPOINT
-    if checkpoint.exists() and (out / store.SPEC).exists():
-        import json
-
-        previous = json.loads((out / store.SPEC).read_text())
-        if previous.get("run_id") == spec.run_id:
-            state = torch.load(checkpoint, weights_only=True)
-            agent.load_state_dict(state["agent"])
-            rows, eval_rows = list(state["rows"]), list(state["eval_rows"])
-            start_episode = int(state["episode"])
-    if start_episode == 0:
-        store.write_json(out / store.SPEC, spec_file)
+    if checkpoint is not None:
+        state = torch.load(checkpoint, weights_only=True)
+        agent.load_state_dict(state["agent"])
+        rows, eval_rows = list(state["rows"]), list(state["eval_rows"])
+        start_episode = int(state["episode"])
+    record_session(out, spec, start_episode)
     diverged = False
     for episode in range(start_episode, spec.episodes):
         if stop_after is not None and episode >= stop_after:
@@ -336,6 +406,6 @@ def train_run(
     for eval_env in eval_envs.values():
         eval_env.close()
     _write_frames(out, rows, eval_rows)
-    checkpoint.unlink(missing_ok=True)
+    (out / CHECKPOINT).unlink(missing_ok=True)
     store.mark_done(out)
     return RunResult(run_dir=out, episodes=pd.DataFrame(rows), diverged=diverged)

@@ -286,6 +286,33 @@ def _robustness(w: _Writer, s: Section) -> None:
         w.add(Text("No failure family is evaluated at two or more severities: no severity curve."))
 
 
+def resumed_line(specs: list[dict]) -> str | None:
+    """A line on the runs resumed from a checkpoint (``spec.json``'s ``resumed`` records: the
+    episode and the code, versions and configuration of each later session), or None if none
+    was: the provenance above is each run's first session's."""
+    records = [(sp, r) for sp in specs for r in sp.get("resumed", [])]
+    if not records:
+        return None
+    runs = len({id(sp) for sp, _ in records})
+    episodes = [int(r["episode"]) for _, r in records]
+    commits = Counter(str(r.get("git_commit")) for _, r in records)
+    keys = ("git_commit", "versions", "python", "platform", "config")
+    other = sum(any(r.get(k) != sp.get(k) for k in keys) for sp, r in records)
+    span = (
+        f"{min(episodes)}" if min(episodes) == max(episodes) else f"{min(episodes)}-{max(episodes)}"
+    )
+    line = (
+        f"resumed from a checkpoint: {runs} runs ({len(records)} resumptions, at episode {span}), "
+        "under git commit " + "; ".join(f"`{c}` ({n})" for c, n in sorted(commits.items()))
+    )
+    if other:
+        line += (
+            f" (**{other} of them under another commit, package versions, Python, platform or "
+            "configuration than their run's first session**)"
+        )
+    return line + "."
+
+
 def _provenance(w: _Writer, s: Section) -> None:
     w.add(Heading("Provenance", 3))
     p = s.protocol
@@ -309,6 +336,9 @@ def _provenance(w: _Writer, s: Section) -> None:
                 + (" (**differs between runs**)" if len(seen) > 1 else "")
             )
         )
+    resumed = resumed_line(specs)
+    if resumed:
+        w.add(Text(resumed))
     versions: dict[str, Counter] = {}
     for sp in specs:
         for pkg, v in (sp.get("versions") or {}).items():

@@ -400,6 +400,22 @@ def test_provenance(built):
     assert "| cartpole-bullet | fffb | 0 1 2 3 4 |" in md
 
 
+def test_resumed_runs_are_named_in_the_provenance():
+    from reports.build import resumed_line
+
+    first = {"git_commit": "abc", "python": "3.11.9", "versions": {"torch": "2.13.0"}}
+    same = {**first, "resumed": [{"episode": 150, **first}]}
+    moved = {**first, "resumed": [{"episode": 175, **first, "git_commit": "def"}]}
+    assert resumed_line([first, first]) is None
+    assert resumed_line([first, same]) == (
+        "resumed from a checkpoint: 1 runs (1 resumptions, at episode 150), under git commit "
+        "`abc` (1)."
+    )
+    line = resumed_line([same, moved, first])
+    assert "2 runs (2 resumptions, at episode 150-175)" in line
+    assert "`abc` (1); `def` (1)" in line and "**1 of them under another commit" in line
+
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 

@@ -3,7 +3,9 @@ checkpoints, and the promised protocol errors."""
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -73,6 +75,13 @@ def test_smoke_protocol_end_to_end(tmp_path):
     # a second invocation skips every run
     again = fffb("run", str(SMOKE), "--out", str(tmp_path), "--quiet")
     assert again.returncode == 0 and "skipped (already done) 4" in again.stdout
+    # ... unless one was trained under another default: refused, saying which and why
+    _record_old_default(run_dir, "lr", 0.123)
+    stale = fffb("run", str(SMOKE), "--out", str(tmp_path), "--quiet")
+    assert stale.returncode == 2, stale.stdout + stale.stderr
+    assert "1 stored run(s) are stale" in stale.stderr and "lr: 0.123 then" in stale.stderr
+    assert str(run_dir) in stale.stderr
+    _record_old_default(run_dir, "lr", recorded["config"]["lr"])
     status = fffb("status", str(tmp_path / "smoke"))
     assert "4 done, 0 incomplete, 0 failed" in status.stdout
 
@@ -189,6 +198,54 @@ def test_resume_from_checkpoint_matches_uninterrupted(tmp_path):
         pd.read_parquet(tmp_path / "whole" / store.EVALS),
         pd.read_parquet(interrupted / store.EVALS),
     )
+    # spec.json keeps the first session's provenance and adds one record per resumed session
+    first = json.loads((tmp_path / "whole" / store.SPEC).read_text())
+    recorded = json.loads((interrupted / store.SPEC).read_text())
+    assert "resumed" not in first
+    assert [r["episode"] for r in recorded["resumed"]] == [2]
+    assert recorded["resumed"][0]["git_commit"] == first["git_commit"]
+    assert recorded["config"] == recorded["resumed"][0]["config"] == first["config"]
+
+
+def _record_old_default(run_dir: Path, field: str, value) -> None:
+    """Make ``run_dir`` look trained by code whose default of ``field`` was ``value``."""
+    recorded = json.loads((run_dir / store.SPEC).read_text())
+    recorded["config"][field] = value
+    store.write_json(run_dir / store.SPEC, recorded)
+
+
+def test_a_run_stored_under_another_default_is_refused(tmp_path):
+    """The run id hashes the protocol's overrides only: a store holding a run trained before a
+    default changed must not pass it off as this code's run, neither skipped as done nor resumed
+    from its checkpoint."""
+    from fffb import FFFBConfig
+    from protocols.train import StaleRunError
+
+    kwargs = dict(task="cartpole-bullet", method="fffb", seed=1, episodes=4, max_episode_steps=20,
+                  checkpoint_every=2)  # fmt: skip
+    done_dir, cut_dir = tmp_path / "done", tmp_path / "cut"
+    train_run(RunSpec(**kwargs), done_dir)
+    train_run(RunSpec(**kwargs), cut_dir, stop_after=3)
+    recorded = json.loads((done_dir / store.SPEC).read_text())
+    assert recorded["config"]["beta_a"] == FFFBConfig().beta_a  # defaults are recorded
+    assert recorded["config"]["hidden_sizes"] == list(FFFBConfig().hidden_sizes)
+    planned = [runner.PlannedRun(RunSpec(**kwargs), d) for d in (done_dir, cut_dir)]
+    runner.run(planned, workers=1, progress=False)  # unchanged configuration: accepted
+    old = FFFBConfig().beta_a * 10
+    _record_old_default(done_dir, "beta_a", old)
+    changed = f"beta_a: {old!r} then, {FFFBConfig().beta_a!r} now"
+    with pytest.raises(StaleRunError, match=re.escape(changed)):
+        runner.run(planned, workers=1, progress=False)
+    cut_dir = tmp_path / "cut2"
+    train_run(RunSpec(**kwargs), cut_dir, stop_after=3)
+    _record_old_default(cut_dir, "eta", 0.5)
+    with pytest.raises(StaleRunError, match=re.escape("eta: 0.5 then")):
+        train_run(RunSpec(**kwargs), cut_dir)
+    # a run stored before configurations were recorded is not checked
+    recorded = json.loads((cut_dir / store.SPEC).read_text())
+    del recorded["config"]
+    store.write_json(cut_dir / store.SPEC, recorded)
+    assert store.is_done(train_run(RunSpec(**kwargs), cut_dir).run_dir)
 
 
 def test_same_seed_identical_episodes(tmp_path):
