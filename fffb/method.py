@@ -641,7 +641,7 @@ class BatchedFFFB:
                 self.gens[i].set_state(other.gens[r].get_state())
 
     def state_dict(self) -> dict[str, Any]:
-        tensors = {k: v.clone() for k, v in self._state_tensors().items()}
+        tensors = {k: v.detach().clone() for k, v in self._state_tensors().items()}
         tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
         state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
         if isinstance(self.optimizer, _TLaPropAdapter):
@@ -658,7 +658,7 @@ class BatchedFFFB:
 
     def seed_state(self, i: int) -> dict[str, Any]:
         """Seed i's state alone (the state of an :class:`FFFBAgent`, N = 1)."""
-        tensors = {k: v[i : i + 1].clone() for k, v in self._state_tensors().items()}
+        tensors = {k: v[i : i + 1].detach().clone() for k, v in self._state_tensors().items()}
         tensors["generator"] = self.gens[i].get_state()[None]
         return {"config": self.cfg.to_dict(), "n": 1, "tensors": tensors}
 
@@ -671,7 +671,10 @@ class BatchedFFFB:
     def _load_row(self, i: int, state: dict[str, Any], j: int) -> None:
         tensors = state["tensors"]
         for k, v in self._state_tensors().items():
-            v[i] = tensors[k][j]
+            # detached: a state saved with requires_grad (the checkpoints of the code before
+            # a9fa63d hold the traces' divergence so) would make the row assignment a graph node
+            # and every later step's update of that tensor a link of an endless chain
+            v[i] = tensors[k][j].detach()
         self.gens[i].set_state(tensors["generator"][j].clone())
 
     def select(self, index) -> None:

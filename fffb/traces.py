@@ -78,11 +78,11 @@ class BatchedTraces:
         return self.e2
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k).clone() for k in self.STATE}
+        return {k: getattr(self, k).detach().clone() for k in self.STATE}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in self.STATE:
-            getattr(self, k).copy_(state[k])
+        for k in self.STATE:  # detached: a saved graph must not become part of this state's
+            getattr(self, k).copy_(state[k].detach())
 
 
 class AdaptiveTraces:
@@ -151,11 +151,11 @@ class BatchedTSoft:
         self.weight_sum.add_(w).mul_(1.0 - self.tau)
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k).clone() for k in self.STATE}
+        return {k: getattr(self, k).detach().clone() for k in self.STATE}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in self.STATE:
-            getattr(self, k).copy_(state[k])
+        for k in self.STATE:  # detached: a saved graph must not become part of this state's
+            getattr(self, k).copy_(state[k].detach())
 
 
 class TSoftTarget:

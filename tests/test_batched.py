@@ -218,6 +218,31 @@ def test_no_state_tensor_keeps_a_graph_between_steps():
     assert not kept
 
 
+def test_a_state_saved_with_a_graph_loads_as_plain_data():
+    """Checkpoints written before the divergence fix hold the traces' divergence with
+    requires_grad: loading one must not carry it into the agent (resumed paper-cartpole runs
+    leaked ~5 kB per batched step so, one tensor per step, measured with gc here)."""
+    core = BatchedFFFB(5, LOW, HIGH, [0, 1])
+    for t in range(3):
+        _step(core, t)
+    state = core.state_dict()
+    state["tensors"]["traces.divergence"].requires_grad_(True)  # as the old code saved it
+    one = core.seed_state(1)
+    one["tensors"]["traces.divergence"].requires_grad_(True)
+    for load in ("group", "seed"):
+        fresh = BatchedFFFB(5, LOW, HIGH, [0, 1])
+        if load == "group":
+            fresh.load_state_dict(state)
+        else:
+            fresh.load_seed_state(1, one)
+        for t in range(3, 6):
+            _step(fresh, t)
+        grads = {k for k, v in fresh._state_tensors().items() if v.requires_grad or v.grad_fn}
+        assert not grads, (load, grads)
+        saved = fresh.state_dict()["tensors"]
+        assert not any(v.requires_grad for v in saved.values())
+
+
 def test_dead_seeds_do_not_change():
     core = BatchedFFFB(5, LOW, HIGH, [0, 1, 2])
     for t in range(4):
