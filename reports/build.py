@@ -297,7 +297,9 @@ def resumed_line(specs: list[dict]) -> str | None:
     episodes = [int(r["episode"]) for _, r in records]
     commits = Counter(str(r.get("git_commit")) for _, r in records)
     keys = ("git_commit", "versions", "python", "platform", "config")
-    other = sum(any(r.get(k) != sp.get(k) for k in keys) for sp, r in records)
+    changed = Counter(
+        k for sp, r in records for k in keys if k in sp and k in r and sp[k] != r[k]
+    )  # a key the first session did not record (config, before a697a83) is not a change
     span = (
         f"{min(episodes)}" if min(episodes) == max(episodes) else f"{min(episodes)}-{max(episodes)}"
     )
@@ -305,10 +307,13 @@ def resumed_line(specs: list[dict]) -> str | None:
         f"resumed from a checkpoint: {runs} runs ({len(records)} resumptions, at episode {span}), "
         "under git commit " + "; ".join(f"`{c}` ({n})" for c, n in sorted(commits.items()))
     )
-    if other:
+    names = {"git_commit": "git commit", "versions": "package versions", "python": "Python",
+             "platform": "platform", "config": "method configuration"}  # fmt: skip
+    if changed:
         line += (
-            f" (**{other} of them under another commit, package versions, Python, platform or "
-            "configuration than their run's first session**)"
+            " (**changed from the run's first session: "
+            + ", ".join(f"{names[k]} in {n}" for k, n in sorted(changed.items()))
+            + "**)"
         )
     return line + "."
 

@@ -119,7 +119,9 @@ def _split_curves(
         ax.set_xlabel("episode")
         ax.set_ylabel(LABELS.get(column, column))
         ax.legend(loc="best", fontsize="small")
-    fig.suptitle(f"{task} / {method}: mean, 95% band over seeds (from {MIN_BAND_RUNS} runs), runs")
+    thin = f", thin: each run (groups of up to {MAX_THIN_LINES})"
+    fig.suptitle(f"{task} / {method}: mean and 95% t-band over seeds (groups of "
+                 f"{MIN_BAND_RUNS}+ runs){thin}")  # fmt: skip
     return fig
 
 
@@ -145,12 +147,13 @@ def ablation(table: pd.DataFrame, task: str) -> Figure | None:
     fig = _figure(1, width=6.0, height=0.6 * len(rows) + 1.4)
     ax = fig.axes[0]
     y = np.arange(len(rows))
+    iqm = rows["final_score_iqm"].to_numpy(float)  # arrays: matplotlib floats a 1-row Series
     ax.errorbar(
-        rows["final_score_iqm"],
+        iqm,
         y,
         xerr=[
-            rows["final_score_iqm"] - rows["final_score_low"],
-            rows["final_score_high"] - rows["final_score_iqm"],
+            iqm - rows["final_score_low"].to_numpy(float),
+            rows["final_score_high"].to_numpy(float) - iqm,
         ],
         fmt="o",
         color="#333333",
