@@ -1,8 +1,11 @@
 """The results store: one directory per protocol, one subdirectory per run.
 
-A run directory holds ``spec.json`` (the resolved run spec, package versions, git commit),
-``episodes.parquet`` (one row per training episode), ``evals.parquet`` (one row per evaluation
-episode, when the run evaluates), and finally ``done``: a run without ``done`` is incomplete.
+A run directory holds ``spec.json`` (the resolved run spec; the method's full configuration,
+defaults included, as ``config``; package versions, Python, platform and git commit of the
+session that started it; and one ``resumed`` record of the same fields, with its start episode,
+per later session), ``episodes.parquet`` (one row per training episode), ``evals.parquet``
+(one row per evaluation episode, when the run evaluates), and finally ``done``: a run without
+``done`` is incomplete.
 Every write is atomic (a temporary file in the same directory, then ``os.replace``), so an
 interrupted run never leaves a half-written file behind. Reports read only this store, through
 :func:`load`.
