@@ -81,7 +81,7 @@ class BatchedTraces:
         return {k: getattr(self, k).detach().clone() for k in self.STATE}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in self.STATE:  # detached: a saved graph must not become part of this state's
+        for k in self.STATE:  # detached: a saved graph must not join this state
             getattr(self, k).copy_(state[k].detach())
 
 
@@ -154,7 +154,7 @@ class BatchedTSoft:
         return {k: getattr(self, k).detach().clone() for k in self.STATE}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in self.STATE:  # detached: a saved graph must not become part of this state's
+        for k in self.STATE:  # detached: a saved graph must not join this state
             getattr(self, k).copy_(state[k].detach())
 
 
