@@ -55,5 +55,5 @@ def _factory(agent_class, config_class):
 for _name, _agent, _config, _description in _BASELINES:
     methods.register(
         _name, _factory(_agent, _config), modes=_agent.modes, description=_description,
-        config_fields=_config.field_names(), config_class=_config,
+        config_class=_config,
     )  # fmt: skip

@@ -209,7 +209,6 @@ def make_batched(
     return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused)
 
 
-_FIELDS = tuple(f.name for f in dataclasses.fields(FFFBConfig))
 _FFFB_MODES = FFFBAgent.modes
 for _name, _description, _defaults in (
     ("fffb", "FB/FF policies, mixture composition (Kobayashi & Yoshizawa)", {}),
@@ -219,4 +218,4 @@ for _name, _description, _defaults in (
     ("fffb-mse-value", "ablation: value loss 0.5 delta^2 (eq. 2)", {"value_loss": "mse"}),
 ):
     register(_name, _fffb_factory, modes=_FFFB_MODES, description=_description,
-             config_fields=_FIELDS, defaults=_defaults, config_class=FFFBConfig)  # fmt: skip
+             config_class=FFFBConfig, defaults=_defaults)  # fmt: skip

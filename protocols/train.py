@@ -14,6 +14,7 @@ at episode ``i`` meets the same episodes as an uninterrupted one.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -154,25 +155,32 @@ class StaleRunError(ValueError):
     """A stored run was trained under another configuration than the one its spec builds now."""
 
 
-def check_config(run_dir: Path, spec: RunSpec) -> None:
+def _recorded_run(run_dir: Path, spec: RunSpec) -> dict[str, Any] | None:
+    """``run_dir``'s ``spec.json`` if it holds ``spec``'s run (the same run id), else None."""
+    path = Path(run_dir) / store.SPEC
+    if not path.exists():
+        return None
+    recorded = json.loads(path.read_text())
+    return recorded if recorded.get("run_id") == spec.run_id else None
+
+
+def check_config(run_dir: Path, spec: RunSpec, recorded: dict[str, Any] | None = None) -> None:
     """Raise :class:`StaleRunError` if ``run_dir`` holds ``spec``'s run trained (in any of its
-    sessions) under a method configuration other than the one ``spec`` builds today.
+    sessions) under a method configuration other than the one ``spec`` builds today
+    (``recorded``: its ``spec.json``, when the caller has read it already).
 
     The run id hashes the protocol's overrides, not the defaults, so after a default changes
     (e.g. ``lstm_lr_scale``) a store's old run still carries the id the protocol expects: skipped
     as done or resumed from its checkpoint, it would mix two configurations silently. Runs stored
     before configurations were recorded carry none and are not checked."""
-    import json
-
-    path = Path(run_dir) / store.SPEC
-    if not path.exists():
+    previous = recorded if recorded is not None else _recorded_run(run_dir, spec)
+    if previous is None:
         return
-    previous = json.loads(path.read_text())
     now = run_config(spec)
-    if now is None or previous.get("run_id") != spec.run_id:
+    if now is None:
         return
-    recorded = [previous.get("config")] + [r.get("config") for r in previous.get("resumed", [])]
-    for old in recorded:
+    configs = [previous.get("config")] + [r.get("config") for r in previous.get("resumed", [])]
+    for old in configs:
         if old is None or old == now:
             continue
         changed = ", ".join(
@@ -192,14 +200,11 @@ def check_config(run_dir: Path, spec: RunSpec) -> None:
 def resume_point(out: Path, spec: RunSpec) -> Path | None:
     """The checkpoint to resume ``spec``'s run from (None: start afresh); raises
     :class:`StaleRunError` for a run stored under another configuration."""
-    import json
-
     checkpoint = Path(out) / CHECKPOINT
-    if not (checkpoint.exists() and (Path(out) / store.SPEC).exists()):
+    recorded = _recorded_run(out, spec) if checkpoint.exists() else None
+    if recorded is None:
         return None
-    if json.loads((Path(out) / store.SPEC).read_text()).get("run_id") != spec.run_id:
-        return None
-    check_config(out, spec)
+    check_config(out, spec, recorded)
     return checkpoint
 
 
@@ -207,8 +212,6 @@ def record_session(out: Path, spec: RunSpec, start_episode: int) -> None:
     """Write ``spec.json`` for a run starting at episode 0, or append this session (its
     configuration, commit and versions) to ``resumed`` for a run resumed at ``start_episode``,
     so a report can tell which code trained which episodes."""
-    import json
-
     session = {"config": run_config(spec), **store.provenance()}
     path = Path(out) / store.SPEC
     if start_episode == 0:
