@@ -120,8 +120,9 @@ class TimeAugmentedConfig(ActorCriticConfig):
         super().__post_init__()
         if self.max_episode_steps is None:
             raise ValueError(
-                "time-augmented needs max_episode_steps (the task's episode limit, T_max); "
-                "protocols.train passes it, or give max_episode_steps=..."
+                "time-augmented needs max_episode_steps (the task's episode limit, T_max): "
+                "build it with protocols.methods.make(..., task=NAME), which passes the task's "
+                "limit, or give max_episode_steps=..."
             )
         if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
             raise ValueError(

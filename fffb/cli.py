@@ -144,14 +144,43 @@ def cmd_train(args: argparse.Namespace) -> int:
         bar.set_postfix(post)
         bar.update(1)
 
-    result = train_run(spec, out, progress=progress)
-    bar.close()
+    from protocols.interrupt import EXIT_INTERRUPTED, stop_on_signals
+    from protocols.store import RunDirError
+    from protocols.train import StaleRunError
+
+    _check_writable(out, "--out")
+    notice = "stopping: the run saves at the end of its current episode (Ctrl-C again aborts)"
+    try:
+        with stop_on_signals(notice) as stop:
+            result = train_run(spec, out, progress=progress, should_stop=stop)
+    except (RunDirError, StaleRunError) as err:
+        raise UsageError(str(err)) from None
+    finally:
+        bar.close()
+    if result.interrupted_at is not None:
+        print(f"interrupted: 1 run saved at episode {result.interrupted_at} in {out}; rerun the "
+              "same command to resume")  # fmt: skip
+        return EXIT_INTERRUPTED
     final = spec_final(spec, result.episodes)
+    verb = "already done, nothing trained:" if result.already_done else "wrote"
     print(
-        f"wrote {out}: {len(result.episodes)} episodes, final-window score {final:.1f}"
+        f"{verb} {out}: {len(result.episodes)} episodes, final-window score {final:.1f}"
         + ("; DIVERGED" if result.diverged else "")
     )
     return 1 if result.diverged else 0
+
+
+def _check_writable(path: Path, what: str) -> None:
+    """UsageError unless ``path`` (or the nearest folder above it that exists) can be written."""
+    import os
+
+    probe = Path(path).absolute()
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UsageError(f"{what} {path}: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise UsageError(f"{what} {path}: {probe} is not writable by this user; choose another")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -171,6 +200,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    _check_writable(Path(args.out), "--out")
     planned = runner.expand(protocol, Path(args.out))
     root = Path(args.out) / protocol.name
     print(
@@ -197,6 +227,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{summary.failed}, diverged {summary.diverged}; wall {summary.wall_s:.1f} s, "
         f"sum of run times {summary.run_s:.1f} s"
     )
+    if summary.interrupted or summary.not_started:
+        from protocols.interrupt import EXIT_INTERRUPTED
+
+        episodes = sorted(set(summary.interrupted.values()))
+        at = (f"at episode {episodes[0]}" if len(episodes) == 1
+              else f"at episodes {episodes[0]}-{episodes[-1]}") if episodes else ""  # fmt: skip
+        print(
+            f"interrupted: {len(summary.interrupted)} runs saved {at}, {summary.not_started} "
+            "not started; rerun the same command to resume"
+        )
+        return EXIT_INTERRUPTED
     if summary.failed:
         for run_dir in runner.status(root)["failed"]:
             print(f"  failed: {run_dir} (see {run_dir / 'error.json'})")
@@ -213,6 +254,7 @@ def store_protocol(protocol, root: Path) -> None:
             "name": protocol.name,
             "hash": protocol.hash,
             "source": protocol.source,
+            "imports": list(protocol.imports),
             "protocol": protocol.raw,
         },
     )
@@ -224,19 +266,59 @@ def cmd_status(args: argparse.Namespace) -> int:
     root = Path(args.dir)
     if not root.is_dir():
         raise UsageError(f"no such results directory: {root}")
-    groups = runner.status(root)
-    total = sum(len(v) for v in groups.values())
-    print(f"{root}: {total} runs: " + ", ".join(f"{len(v)} {k}" for k, v in groups.items()))
-    for kind in ("incomplete", "failed"):
-        for run_dir in groups[kind]:
-            print(f"  {kind}: {run_dir} ({runner.progress_line(run_dir)})")
+    rows = runner.status_rows(root)
+    if not rows:
+        raise UsageError(
+            f"{root} holds no runs (no spec.json below it): give a results store, e.g. the "
+            "--out of fffb run followed by the protocol's name (results/smoke)"
+        )
+    counts = {k: sum(r["status"] == k for r in rows) for k in ("done", "incomplete", "failed")}
+    print(f"{root}: {len(rows)} runs: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
+    table = [[r["status"], r["task"], r["method"], str(r["seed"]), r["episodes"],
+              "-" if r["score"] is None else f"{r['score']:.1f}"] for r in rows]  # fmt: skip
+    window = sorted({r["window"] for r in rows})
+    last = f"last {window[0]}" if len(window) == 1 else "success window"
+    print(_table(table, ["status", "task", "method", "seed", "episodes", f"score ({last})"]))
+    for run_dir in runner.status(root)["failed"]:
+        print(f"  failed: {run_dir} (see {run_dir / 'error.json'})")
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     import reports
 
+    root = Path(args.dir)
+    _check_writable(Path(args.out) if args.out else root / "report", "--out")
+    _import_store_plugins(root)
     return reports.cli_main(args.dir, args.out, reps=args.reps, seed=args.seed, check=args.check)
+
+
+def _import_store_plugins(root: Path) -> None:
+    """Import the modules that the protocols of a store imported (their tasks, methods or
+    presets), as recorded in each ``protocol.json``: a report of such a store must know them. One
+    that cannot be imported is named on stderr; the report goes on without it."""
+    import json
+
+    from protocols.spec import import_plugins
+
+    files = [root / "protocol.json"] if (root / "protocol.json").exists() else []
+    files += sorted(root.glob("*/protocol.json"))
+    for path in files:
+        try:
+            stored = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        imports = stored.get("imports")
+        if imports is None:  # recorded before resolved imports were stored: resolve as spec.load
+            base = Path(stored.get("source") or path).parent
+            imports = [str((base / i).resolve()) if i.endswith(".py") else i
+                       for i in stored.get("protocol", {}).get("imports", [])]  # fmt: skip
+        for item in imports:
+            try:
+                import_plugins([item])
+            except Exception as err:
+                print(f"fffb report: warning: cannot import {item} (from {path}): {err}",
+                      file=sys.stderr)  # fmt: skip
 
 
 def spec_final(spec, episodes) -> float:

@@ -70,6 +70,17 @@ class FFFBConfig:
     """Ablation ``fffb-sum``: a = a_FB + a_FF instead of the mixture (see FFFBAgent docstring)."""
     beta_T: float = 10.0
     """beta_T: inverse temperature of the mixture ratio w (eq. 28, Table 1)."""
+    w_clip: float = 0.0
+    """OPEN (study switch): w is clamped to [w_clip, 1 - w_clip]; 0 = eq. 28 as written. Near 0
+    the regularizer beta_a w^2 H(FB||FF), the only term that pulls FF toward FB, vanishes, and
+    FF dominance becomes absorbing; a floor keeps both components in the mixture."""
+    fb_first_episodes: int = 0
+    """OPEN (study switch): for the first K training episodes of a run, w is held at 1: the
+    composed policy acts with pi_FB, ln pi is pi_FB's, and the regularizer has its full weight
+    (w^2 = 1), so FF learns to imitate FB before the mixture ratio decides. The paper's Fig. 5
+    has FB dominate first, which independently initialised heads (w ~ 0.2-0.9 at step 0) do
+    not guarantee. Held rather than initialising FF to FB's output: it keeps the paper's
+    initialisation and acts on the composition only. The reported w is the one used. 0: off."""
     grad_through_w: bool = False
     """OPEN: whether gradients flow through w (paper: heuristic design; default: no)."""
     action_squash: Literal["sigmoid", "tanh", "clip"] = "sigmoid"
@@ -153,6 +164,12 @@ class FFFBConfig:
             raise ValueError(f"eta must be in [0, 1], got {self.eta!r}")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma!r}")
+        if not 0.0 <= self.w_clip < 0.5:
+            raise ValueError(f"w_clip must be in [0, 0.5), got {self.w_clip!r}")
+        if not isinstance(self.fb_first_episodes, int) or self.fb_first_episodes < 0:
+            raise ValueError(
+                f"fb_first_episodes must be a non-negative integer, got {self.fb_first_episodes!r}"
+            )
         if self.mc_samples < 1:
             raise ValueError(f"mc_samples must be >= 1, got {self.mc_samples!r}")
         if not 0.0 < self.target_tau <= 1.0:

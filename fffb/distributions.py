@@ -7,8 +7,12 @@ Sampling never touches the global RNG: :func:`standard_t` draws from a ``torch.G
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch.distributions import StudentT
+
+from fffb import invariant
 
 __all__ = [
     "entropy",
@@ -61,8 +65,13 @@ def rsample(dist: StudentT, n: int, generator: torch.Generator) -> torch.Tensor:
 
 
 def log_prob(dist: StudentT, value: torch.Tensor) -> torch.Tensor:
-    """ln p(value), summed over the last (event) axis."""
-    return dist.log_prob(value).sum(-1)
+    """ln p(value), summed over the last (event) axis: ``StudentT.log_prob``'s formula with the
+    batch-invariant ln(1 + x) of :mod:`fffb.invariant`."""
+    df, scale = dist.df, dist.scale
+    y = (value - dist.loc) / scale
+    z = (scale.log() + 0.5 * df.log() + 0.5 * math.log(math.pi) + torch.lgamma(0.5 * df)
+         - torch.lgamma(0.5 * (df + 1.0)))  # fmt: skip
+    return (-0.5 * (df + 1.0) * invariant.log1p(y.square() / df) - z).sum(-1)
 
 
 def entropy(dist: StudentT) -> torch.Tensor:
@@ -93,10 +102,10 @@ def mixture_ratio(
     Written as sigmoid((H_FF - H_FB) d beta_T), the same value without overflow. d is the L2
     distance of the two locations, so similar policies give w ~ 0.5 whatever their entropies.
     """
-    return torch.sigmoid((h_ff - h_fb) * d * beta_t)
+    return invariant.sigmoid((h_ff - h_fb) * d * beta_t)
 
 
 def mixture_log_prob(w: torch.Tensor, logp_fb: torch.Tensor, logp_ff: torch.Tensor) -> torch.Tensor:
     """ln pi = ln(w pi_FB + (1 - w) pi_FF) by log-sum-exp (eq. 13)."""
-    stacked = torch.stack([torch.log(w) + logp_fb, torch.log1p(-w) + logp_ff], dim=0)
+    stacked = torch.stack([torch.log(w) + logp_fb, invariant.log1p(-w) + logp_ff], dim=0)
     return torch.logsumexp(stacked, dim=0)

@@ -77,7 +77,7 @@ def _get(name: str, fn):
 
 def _seed_dim_dynamic(*tensors: torch.Tensor) -> None:
     for t in tensors:
-        torch._dynamo.maybe_mark_dynamic(t, 0)
+        torch._dynamo.decorators.mark_unbacked(t, 0)
 
 
 @torch.no_grad()

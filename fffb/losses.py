@@ -10,6 +10,8 @@ import math
 
 import torch
 
+from fffb.invariant import scalar_pow
+
 __all__ = [
     "BatchedTemperature",
     "OptimalityTemperature",
@@ -138,7 +140,7 @@ class BatchedTemperature:
         n = self.mean_sq.shape[0]
         if self.mode == "fixed":
             return torch.full((n,), float(self.tau0), dtype=torch.float64)
-        rms = torch.sqrt(self.mean_sq / (1.0 - self.decay ** self.count.double()))
+        rms = torch.sqrt(self.mean_sq / (1.0 - scalar_pow(self.decay, self.count)))
         tau = (self.scale * rms).clamp_min(self.floor)
         return torch.where(self.count == 0, max(self.floor, self.tau0), tau)
 

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from fffb import distributions as dist
+from fffb import invariant
 from fffb.agent import Agent, action_bounds, squash_action
 from fffb.config import FFFBConfig
 from fffb.losses import BatchedTemperature, coefficient, graph_cut, model_loss, traj_loss
@@ -154,9 +154,9 @@ class _Parts:
         out = self._head(name, x)
         n = module.out_size
         loc = out[..., :n]
-        scale = F.softplus(out[..., n : 2 * n]) + module.scale_min
+        scale = invariant.softplus(out[..., n : 2 * n]) + module.scale_min
         if module.learn_dof:
-            df = F.softplus(out[..., 2 * n :]) + module.dof_min
+            df = invariant.softplus(out[..., 2 * n :]) + module.dof_min
         else:
             df = module.fixed_dof.expand((*loc.shape[:-1], 1))
         return dist.student_t(df, loc, scale)
@@ -275,6 +275,7 @@ class BatchedFFFB:
                      **{k: torch.zeros(n, 1, a) for k in ("a", "a_fb", "a_ff", "y_fb", "y_ff")},
                      "branch": torch.zeros(n, dtype=torch.int64)}  # fmt: skip
         self.has_last = torch.zeros(n, dtype=torch.bool)
+        self.episodes_done = torch.zeros(n, dtype=torch.int64)  # training episodes ended
         # outputs at the next state before the last update, for the trace divergence
         self.base = {"s": torch.zeros(n, 1, o), "v": torch.zeros(n, 1),
                      **{f"{p}_{k}": torch.ones(n, 1, a) for p in ("fb", "ff")
@@ -321,7 +322,8 @@ class BatchedFFFB:
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         """Every per-seed state tensor (leading dimension N), by name; live references."""
         out = {"flat": self.flat, "flat_target": self.flat_target, "hs": self.hs, "ha": self.ha,
-               "has_last": self.has_last, "has_base": self.has_base}  # fmt: skip
+               "has_last": self.has_last, "has_base": self.has_base,
+               "episodes_done": self.episodes_done}  # fmt: skip
         out.update({f"esn.{k}": v for k, v in self.esn_buffers.items()})
         out.update({f"last.{k}": v for k, v in self.last.items()})
         out.update({f"base.{k}": v for k, v in self.base.items()})
@@ -418,10 +420,17 @@ class BatchedFFFB:
         return self._to_env(a[:, 0])
 
     def _ratio(self, fb, ff):
-        """w (eq. 28), d, H_FB, H_FF for batched distributions."""
+        """w (eq. 28; clamped by ``w_clip``, held at 1 during ``fb_first_episodes``), d, H_FB,
+        H_FF for batched distributions."""
+        cfg = self.cfg
         h_fb, h_ff = dist.entropy(fb), dist.entropy(ff)
         d = torch.linalg.vector_norm(fb.loc - ff.loc, dim=-1)
-        w = dist.mixture_ratio(h_fb, h_ff, d, self.cfg.beta_T)
+        w = dist.mixture_ratio(h_fb, h_ff, d, cfg.beta_T)
+        if cfg.w_clip:
+            w = w.clamp(cfg.w_clip, 1.0 - cfg.w_clip)
+        if cfg.fb_first_episodes:
+            hold = (self.episodes_done < cfg.fb_first_episodes).view(-1, *([1] * (w.dim() - 1)))
+            w = torch.where(hold, torch.ones_like(w), w)
         return w, d, h_fb, h_ff
 
     def _to_env(self, a: torch.Tensor) -> np.ndarray:
@@ -442,14 +451,14 @@ class BatchedFFFB:
             dead = (~mask).nonzero().flatten()
             saved = {k: v[dead].clone() for k, v in self._state_tensors().items()}
         try:
-            return self._observe(obs, reward, next_obs, terminated, mask)
+            return self._observe(obs, reward, next_obs, terminated, truncated, mask)
         finally:
             if saved is not None:
                 tensors = self._state_tensors()
                 for k, v in saved.items():
                     tensors[k][dead] = v
 
-    def _observe(self, obs, reward, next_obs, terminated, mask) -> dict[str, np.ndarray]:
+    def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
         cfg, parts, last, n = self.cfg, self.parts, self.last, self.n
         rows = range(n) if mask is None else mask.nonzero().flatten().tolist()
         s, s1 = self._obs(obs), self._obs(next_obs)
@@ -540,6 +549,8 @@ class BatchedFFFB:
                         ("df", "loc", "scale")}}  # fmt: skip
         self.has_base.fill_(True)
         self.has_last.fill_(False)
+        ended = terminated | torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
+        self.episodes_done += ended.to(torch.int64)  # (waiting seeds are restored by observe)
         out = torch.cat([t.detach().reshape(n, 1) for t in (
             w, d, h_fb, h_ff, delta, coef, tau, v, loss_value, loss_model, loss_traj, loss_all,
             nll_obs, kl_z, reg_a, log_pi, decay.float(), div,
@@ -695,6 +706,7 @@ class BatchedFFFB:
         self.last = {k: v[idx] for k, v in self.last.items()}
         self.base = {k: v[idx] for k, v in self.base.items()}
         self.has_last, self.has_base = self.has_last[idx], self.has_base[idx]
+        self.episodes_done = self.episodes_done[idx]
         for obj in (self.optimizer, self.target, self.traces, self.temperature):
             for k in obj.STATE:
                 setattr(obj, k, getattr(obj, k)[idx].contiguous())

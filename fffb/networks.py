@@ -14,6 +14,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from fffb import invariant
 from fffb.distributions import student_t
 
 __all__ = [
@@ -36,6 +37,13 @@ def init_linear_(module: nn.Module, generator: torch.Generator) -> None:
             nn.init.uniform_(m.bias, -bound, bound, generator=generator)
 
 
+class SiLU(nn.Module):
+    """x sigmoid(x) (Swish), batch-invariant (:func:`fffb.invariant.silu`)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return invariant.silu(x)
+
+
 class MLP(nn.Module):
     """in -> [Linear -> LayerNorm -> SiLU] x len(hidden) -> features (section 6.1)."""
 
@@ -44,7 +52,7 @@ class MLP(nn.Module):
         layers: list[nn.Module] = []
         size = in_size
         for h in hidden:
-            layers += [nn.Linear(size, h), nn.LayerNorm(h, elementwise_affine=affine), nn.SiLU()]
+            layers += [nn.Linear(size, h), nn.LayerNorm(h, elementwise_affine=affine), SiLU()]
             size = h
         self.body = nn.Sequential(*layers)
         self.out_size = size
@@ -84,9 +92,9 @@ class StudentTHead(nn.Module):
         out = self.head(self.body(x))
         n = self.out_size
         loc = out[..., :n]
-        scale = F.softplus(out[..., n : 2 * n]) + self.scale_min
+        scale = invariant.softplus(out[..., n : 2 * n]) + self.scale_min
         if self.learn_dof:
-            df = F.softplus(out[..., 2 * n :]) + self.dof_min
+            df = invariant.softplus(out[..., 2 * n :]) + self.dof_min
         else:
             df = self.fixed_dof.expand((*loc.shape[:-1], 1))
         return student_t(df, loc, scale)
@@ -189,7 +197,7 @@ def batched_mlp(x: torch.Tensor, layers) -> torch.Tensor:
         x = F.layer_norm(batched_linear(x, weight, bias), (weight.shape[1],))
         if gain is not None:
             x = torch.addcmul(shift.unsqueeze(1), x, gain.unsqueeze(1))
-        x = F.silu(x)
+        x = invariant.silu(x)
     return x
 
 

@@ -21,6 +21,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from fffb.invariant import row_reduce, scalar_pow
+
 __all__ = [
     "BatchedTDAmsProp",
     "FlatParams",
@@ -49,15 +51,17 @@ class SegmentLayout:
 
     def segment_sum(self, x: torch.Tensor) -> torch.Tensor:
         """[N, P] -> [N, K]: the sum over each tensor's elements, per row (one reduction per
-        tensor: the same summation as the single-seed code's per-tensor ``sum``)."""
-        return torch.stack([v.sum(dim=1) for v in torch.split(x, self.numels, dim=1)], dim=1)
+        tensor; batch-invariant: a row's sums do not depend on N, :func:`fffb.invariant.
+        row_reduce`)."""
+        return torch.stack(
+            [row_reduce(lambda v: v.sum(dim=1), v) for v in torch.split(x, self.numels, dim=1)], 1
+        )
 
     def segment_norm_sq(self, x: torch.Tensor) -> torch.Tensor:
-        """[N, P] -> [N, K]: the squared L2 norm of each tensor's elements, per row (one
-        ``_foreach_norm`` call for one row; the same values as a norm per row segment)."""
-        if x.shape[0] == 1:
-            return torch.stack(torch._foreach_norm(torch.split(x[0], self.numels)))[None].square_()
-        norms = [torch.linalg.vector_norm(v, dim=1) for v in torch.split(x, self.numels, dim=1)]
+        """[N, P] -> [N, K]: the squared L2 norm of each tensor's elements, per row
+        (batch-invariant, as :meth:`segment_sum`)."""
+        norms = [row_reduce(lambda v: torch.linalg.vector_norm(v, dim=1), v)
+                 for v in torch.split(x, self.numels, dim=1)]  # fmt: skip
         return torch.stack(norms, dim=1).square_()
 
     def expand(self, v: torch.Tensor) -> torch.Tensor:
@@ -209,9 +213,8 @@ class BatchedTDAmsProp:
         beta1, beta2 = self.betas
         grad = self.grad
         self.step_count += 1
-        steps = self.step_count.double()
-        bias_correction1 = 1.0 - beta1**steps  # per seed, float64 as the scalar version
-        bias_correction2 = 1.0 - beta2**steps
+        bias_correction1 = 1.0 - scalar_pow(beta1, self.step_count)  # per seed, float64
+        bias_correction2 = 1.0 - scalar_pow(beta2, self.step_count)
         if self.fused and not math.isinf(self.k_dof):
             self._fused_step(bias_correction1, bias_correction2)
             return

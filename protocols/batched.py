@@ -48,11 +48,6 @@ from protocols.train import (
 __all__ = ["group_key", "train_group"]
 
 
-#: compiling the fused kernels costs 7-25 s per worker (measured here); at 2 seeds the saving per
-#: step is small, and the smoke protocol ran 48.8 s fused vs 21.7 s unbatched: fuse from 4 seeds
-FUSED_MIN_SEEDS = 4
-
-
 def group_key(spec: RunSpec) -> str:
     """Runs with the same key can share a batch: everything that defines a run but the seed."""
     identity = spec.identity()
@@ -98,15 +93,16 @@ def train_group(
     *,
     progress: Callable[[int, dict[str, Any]], None] | None = None,
     stop_after: int | None = None,
-    fused: bool | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> list[RunResult]:
     """Train the runs ``specs`` (one group: see :func:`group_key`) together; run i is written to
     ``run_dirs[i]`` as :func:`protocols.train.train_run` would write it. ``progress(i, row)``
     gets every episode row of run i; ``stop_after`` stops every run after that many episodes
-    (left without ``done``, as train_run's). ``fused``: the compiled element-wise kernels of
-    :mod:`fffb.fused` (default: for groups of FUSED_MIN_SEEDS+ seeds, unless FFFB_FUSED=0 or scalar
-    kernels);
-    they change results at float-rounding level only."""
+    (left without ``done``, as train_run's). The compiled element-wise kernels of
+    :mod:`fffb.fused` are used unless FFFB_FUSED=0 (or scalar kernels), whatever the number of
+    seeds, so that a seed's numbers do not depend on its group; ``spec.json`` records which
+    (:func:`protocols.train.computation`). ``should_stop``: as train_run's (each run of the
+    group stops at the end of its current episode)."""
     from fffb import fused as fused_kernels
 
     torch.set_num_threads(1)
@@ -117,13 +113,12 @@ def train_group(
         raise ValueError(f"method {spec0.method!r} has no seed-batched implementation")
     n = len(specs)
     outs = [Path(d) for d in run_dirs]
-    for out in outs:
-        store.prepare_run_dir(out)
+    for out, spec in zip(outs, specs, strict=True):
+        store.prepare_run_dir(out, spec.run_id)
     # every run's checkpoint (or None) before anything is built: a stale run fails fast
     checkpoints = [resume_point(out, spec) for out, spec in zip(outs, specs, strict=True)]
     envs = [make_env(spec) for spec in specs]
-    if fused is None:
-        fused = n >= FUSED_MIN_SEEDS and fused_kernels.enabled_by_default()
+    fused = fused_kernels.enabled_by_default()  # for any N: see protocols.train.computation
     core = methods.make_batched(spec0.method, envs[0].observation_space, envs[0].action_space,
                                 [agent_seed(s.seed) for s in specs], fused=fused,
                                 **spec0.overrides)  # fmt: skip
@@ -147,6 +142,7 @@ def train_group(
     finished = [False] * n  # done (or diverged): written and marked done
     stopped = [False] * n  # reached stop_after: left for a resume
     diverged = [False] * n
+    interrupted_at: list[int | None] = [None] * n
     results: list[RunResult | None] = [None] * n
 
     def finish(i: int) -> None:
@@ -168,7 +164,9 @@ def train_group(
         if not active:
             break
         stops = {i: _next_stop(specs[i], episode[i], stop_after) for i in active}
-        _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress)
+        _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
+                     should_stop)  # fmt: skip
+        interrupted = should_stop is not None and should_stop()
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
         due = [i for i in active if not diverged[i]
                and _eval_due(specs[i].eval, episode[i], specs[i].episodes)]  # fmt: skip
@@ -179,8 +177,11 @@ def train_group(
             if diverged[i] or trained >= specs[i].episodes:
                 finish(i)
                 continue
-            if specs[i].checkpoint_every and trained % specs[i].checkpoint_every == 0:
+            every = specs[i].checkpoint_every
+            if (every and trained % every == 0) or interrupted:
                 _save_checkpoint(outs[i], trained, _SeedView(core, i), rows[i], eval_rows[i])
+            if interrupted:
+                stopped[i], interrupted_at[i] = True, trained
             if stop_after is not None and trained >= stop_after:
                 stopped[i] = True
     for i in range(n):
@@ -189,13 +190,15 @@ def train_group(
             for e in eval_envs[i].values():
                 e.close()
             results[i] = RunResult(run_dir=outs[i], episodes=pd.DataFrame(rows[i]),
-                                   diverged=False)  # fmt: skip
+                                   diverged=False, interrupted_at=interrupted_at[i])  # fmt: skip
     return results  # type: ignore[return-value]
 
 
-def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress) -> None:
+def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
+                 should_stop=None) -> None:  # fmt: skip
     """Step the runs ``active`` (one batch of their seeds) until each reaches ``stops[i]``
-    episodes or diverges; episode rows as train.run_episode + train_run build them."""
+    episodes, diverges, or ends an episode after ``should_stop()`` turned True; episode rows as
+    train.run_episode + train_run build them."""
     batch = core.subset(active)
     members = list(active)  # run index of each batch row
     obs: list[np.ndarray] = []
@@ -252,7 +255,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
                 leave.append(pos)
                 continue
             episode[i] += 1
-            if episode[i] >= stops[i]:
+            if episode[i] >= stops[i] or (should_stop is not None and should_stop()):
                 leave.append(pos)
             else:
                 start(pos)

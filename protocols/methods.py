@@ -18,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import types
+import typing
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +39,7 @@ __all__ = [
     "modes",
     "names",
     "register",
+    "register_variant",
 ]
 
 Factory = Callable[..., Agent]
@@ -116,6 +119,62 @@ def _check_fields(spec: MethodSpec, overrides: Mapping[str, Any]) -> None:
             f"unknown config field(s) {unknown} for method {spec.name!r}; "
             f"valid fields: {list(spec.config_fields)}"
         )
+    if spec.config_class is not None:
+        hints = typing.get_type_hints(spec.config_class)
+        for key, value in overrides.items():
+            if key in hints and not _fits(value, hints[key]):
+                raise ValueError(
+                    f"config field {key!r} of method {spec.name!r} takes {_describe(hints[key])}, "
+                    f"got {value!r}"
+                )
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Does ``value`` (as parsed from JSON or TOML) fit the type annotation ``hint``?"""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if origin is typing.Literal:
+        return value in args
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (tuple, list) or hint in (tuple, list):
+        if not isinstance(value, list | tuple):
+            return False
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            return len(value) == len(args) and all(
+                _fits(v, a) for v, a in zip(value, args, strict=True)
+            )
+        return all(_fits(v, args[0]) for v in value) if args else True
+    return True  # an annotation this check does not know: the config class validates it
+
+
+def _describe(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if hint is type(None):
+        return "null (None)"
+    if origin is tuple:
+        plural = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
+        inner = plural.get(args[0], "values") if args else "values"
+        if not args or args[-1] is Ellipsis:
+            return f"a list of {inner}"
+        return f"a list of {len(args)} values"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
 
 
 def names() -> list[str]:
@@ -147,8 +206,8 @@ def check_overrides(name: str, overrides: Mapping[str, Any]) -> None:
     """Raise ValueError if ``name`` is unknown or an override is not one of its config fields."""
     spec = _spec(name)
     _check_fields(spec, overrides)
-    if spec.factory is _fffb_factory:  # also check the values (FFFBConfig validates them)
-        FFFBConfig(**{**spec.defaults, **overrides})
+    if spec.config_class is not None:  # also check the values (the config class validates them)
+        spec.config_class(**{**spec.defaults, **overrides})
 
 
 def resolved_config(name: str, overrides: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -165,9 +224,26 @@ def resolved_config(name: str, overrides: Mapping[str, Any]) -> dict[str, Any] |
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
-def make(name: str, observation_space: Any, action_space: Any, seed: int = 0, **overrides) -> Agent:
-    """Build ``name`` for gymnasium-style Box spaces (anything with shape, low, high)."""
+def make(
+    name: str,
+    observation_space: Any,
+    action_space: Any,
+    seed: int = 0,
+    *,
+    task: str | None = None,
+    **overrides,
+) -> Agent:
+    """Build ``name`` for gymnasium-style Box spaces (anything with shape, low, high).
+
+    ``task`` (a registered task's name) supplies what a method takes from its task: the episode
+    limit of a method with a ``max_episode_steps`` field (``time-augmented``'s T_max), unless
+    given in ``overrides``; so every method is built the same way for a task:
+    ``make(name, env.observation_space, env.action_space, seed, task="cartpole-bullet")``."""
     spec = _spec(name)
+    if task is not None and "max_episode_steps" in (spec.config_fields or ()):
+        import tasks
+
+        overrides.setdefault("max_episode_steps", tasks.get(task).max_episode_steps)
     _check_fields(spec, overrides)
     if not hasattr(action_space, "low") or not hasattr(action_space, "high"):
         raise ValueError(f"method {name!r} needs a Box action space, got {action_space!r}")
@@ -209,7 +285,13 @@ def make_batched(
     return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused)
 
 
-_FFFB_MODES = FFFBAgent.modes
+def register_variant(name: str, description: str, **fields: Any) -> MethodSpec:
+    """Register the FB/FF method with config ``fields`` changed as method ``name`` (an ablation,
+    a study's variant): seed-batched like the method, listed by ``fffb methods``."""
+    return register(name, _fffb_factory, modes=FFFBAgent.modes, description=description,
+                    config_class=FFFBConfig, defaults=fields)  # fmt: skip
+
+
 for _name, _description, _defaults in (
     ("fffb", "FB/FF policies, mixture composition (Kobayashi & Yoshizawa)", {}),
     ("fffb-no-reg", "ablation: no FB/FF regularizer", {"beta_a": 0.0}),
@@ -217,5 +299,4 @@ for _name, _description, _defaults in (
     ("fffb-full-graph", "ablation: full graph through the action in f(z, a)", {"eta": 1.0}),
     ("fffb-mse-value", "ablation: value loss 0.5 delta^2 (eq. 2)", {"value_loss": "mse"}),
 ):
-    register(_name, _fffb_factory, modes=_FFFB_MODES, description=_description,
-             config_class=FFFBConfig, defaults=_defaults)  # fmt: skip
+    register_variant(_name, _description, **_defaults)

@@ -27,7 +27,7 @@ import time
 import traceback
 from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import Any
@@ -35,10 +35,20 @@ from typing import Any
 import numpy as np
 
 from protocols import store
+from protocols.interrupt import stop_on_signals
 from protocols.spec import Protocol
 from protocols.train import RunSpec, train_run
 
-__all__ = ["PlannedRun", "Summary", "expand", "plan_groups", "progress_line", "run", "status"]
+__all__ = [
+    "PlannedRun",
+    "Summary",
+    "expand",
+    "plan_groups",
+    "progress_line",
+    "run",
+    "status",
+    "status_rows",
+]
 
 #: the largest batch of seeds one worker trains (memory and the batch's longest run)
 GROUP_SIZE = 32
@@ -65,6 +75,10 @@ class Summary:
     wall_s: float = 0.0
     #: the sum of the runs' own wall times (for the sweep overhead)
     run_s: float = 0.0
+    #: runs stopped by a signal, each saved at an episode boundary: run dir -> episodes saved
+    interrupted: dict[str, int] = field(default_factory=dict)
+    #: runs not started because a signal stopped the sweep first
+    not_started: int = 0
 
     @property
     def ok(self) -> bool:
@@ -94,7 +108,11 @@ def expand(protocol: Protocol, out: Path) -> list[PlannedRun]:
 
 
 def _execute(
-    spec: RunSpec, run_dir: Path, events: Any = None, imports: tuple[str, ...] = ()
+    spec: RunSpec,
+    run_dir: Path,
+    events: Any = None,
+    imports: tuple[str, ...] = (),
+    stop: Any = None,
 ) -> dict[str, Any]:
     """Worker body: train one run; report progress to ``events``; never raise."""
     import torch
@@ -112,13 +130,9 @@ def _execute(
     try:
         (run_dir / store.ERROR).unlink(missing_ok=True)
         import_plugins(imports)
-        result = train_run(spec, run_dir, progress=progress)
-        return {
-            "run_dir": str(run_dir),
-            "status": "done",
-            "diverged": result.diverged,
-            "wall_s": time.perf_counter() - start,
-        }
+        result = train_run(spec, run_dir, progress=progress,
+                           should_stop=None if stop is None else stop.is_set)  # fmt: skip
+        return _outcome(result, time.perf_counter() - start)
     except Exception as err:  # recorded, the sweep goes on
         store.write_json(
             run_dir / store.ERROR,
@@ -132,8 +146,19 @@ def _execute(
         }
 
 
+def _outcome(result: Any, wall_s: float) -> dict[str, Any]:
+    """A worker's report of one run's RunResult."""
+    status = "done" if result.interrupted_at is None else "interrupted"
+    return {"run_dir": str(result.run_dir), "status": status, "diverged": result.diverged,
+            "episode": result.interrupted_at, "wall_s": wall_s}  # fmt: skip
+
+
 def _execute_group(
-    specs: list[RunSpec], run_dirs: list[Path], events: Any = None, imports: tuple[str, ...] = ()
+    specs: list[RunSpec],
+    run_dirs: list[Path],
+    events: Any = None,
+    imports: tuple[str, ...] = (),
+    stop: Any = None,
 ) -> list[dict[str, Any]]:
     """Worker body for a batch of runs (one group): train them together; never raise (a failure
     is recorded in every run of the batch that is not done)."""
@@ -154,10 +179,10 @@ def _execute_group(
         for run_dir in run_dirs:
             (run_dir / store.ERROR).unlink(missing_ok=True)
         import_plugins(imports)
-        results = train_group(specs, run_dirs, progress=progress)
+        results = train_group(specs, run_dirs, progress=progress,
+                              should_stop=None if stop is None else stop.is_set)  # fmt: skip
         wall = time.perf_counter() - start
-        return [{"run_dir": str(r.run_dir), "status": "done", "diverged": r.diverged,
-                 "wall_s": wall / len(results)} for r in results]  # fmt: skip
+        return [_outcome(r, wall / len(results)) for r in results]
     except Exception as err:  # recorded, the sweep goes on
         out = []
         for run_dir in run_dirs:
@@ -202,25 +227,55 @@ def plan_groups(
 
 
 class _Progress:
-    """One overall bar (runs, ETA) and one bar per active run (episodes)."""
+    """Progress of a sweep. On a terminal: one overall bar counting the episodes this sweep still
+    has to train (so its rate and ETA are the sweep's, whatever the batching) and one bar per
+    active run. Elsewhere (a log file, a pipe): a plain line every ``every_s`` seconds and when a
+    run finishes."""
 
-    def __init__(self, todo: list[PlannedRun], skipped: int, enabled: bool):
+    def __init__(self, todo: list[PlannedRun], skipped: int, enabled: bool, *,
+                 stream: Any = None, every_s: float = 60.0,
+                 tty: bool | None = None) -> None:  # fmt: skip
+        import sys
+
         from tqdm import tqdm
 
         self.tqdm = tqdm
+        self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
+        self.tty = self.stream.isatty() if tty is None else tty
         self.by_dir = {str(p.run_dir): p for p in todo}
+        self.runs_total, self.runs_done = len(todo) + skipped, skipped
+        # episodes this sweep trains: a resumed run's earlier ones leave the total at its first
+        # report, so rate and ETA count only this session's work
+        self.episodes_total = sum(p.spec.episodes for p in todo)
+        self.episodes_done = 0
+        self.last: dict[str, int] = {}  # run -> episodes trained, as last reported
+        self.start = self.last_line = time.monotonic()
+        self.every_s = every_s
         self.overall = tqdm(
-            total=len(todo) + skipped,
-            initial=skipped,
-            desc="runs",
-            unit="run",
-            disable=not enabled,
+            total=self.episodes_total,
+            desc=f"sweep ({self.runs_done}/{self.runs_total} runs done)",
+            unit="ep",
+            disable=not (enabled and self.tty),
             position=0,
+            file=self.stream,
         )
         self.bars: dict[str, Any] = {}
 
     def episode(self, run_dir: str, episode: int, score: float, w: float | None) -> None:
+        first = run_dir not in self.last
+        if first:  # a resumed run: its episodes before this session are not this sweep's work
+            self.episodes_total -= episode
+            self.overall.total = self.episodes_total
+        self.last[run_dir] = episode + 1
+        self.episodes_done += 1
+        self.overall.update(1)
+        if self.tty:
+            self._bar(run_dir, episode, score, w, first)
+        elif self.enabled and time.monotonic() - self.last_line >= self.every_s:
+            self._line()
+
+    def _bar(self, run_dir: str, episode: int, score: float, w: float | None, first: bool) -> None:
         bar = self.bars.get(run_dir)
         if bar is None:
             planned = self.by_dir[run_dir]
@@ -235,6 +290,7 @@ class _Progress:
                 leave=False,
                 disable=not self.enabled,
                 position=len(self.bars) + 1,
+                file=self.stream,
             )
             self.bars[run_dir] = bar
         bar.n = episode + 1
@@ -243,16 +299,44 @@ class _Progress:
             post["w"] = f"{w:.2f}"
         bar.set_postfix(post, refresh=True)
 
-    def finished(self, run_dir: str) -> None:
+    def _line(self) -> None:
+        """One plain progress line: runs done, episodes trained of this sweep's, rate, ETA."""
+        self.last_line = now = time.monotonic()
+        rate = self.episodes_done / max(now - self.start, 1e-9)
+        left = max(self.episodes_total - self.episodes_done, 0)
+        eta = _duration(left / rate) if rate > 0 else "?"
+        running = sum(1 for r in self.last if r in self.by_dir)
+        print(
+            f"[{time.strftime('%H:%M:%S')}] runs {self.runs_done}/{self.runs_total} done, "
+            f"{running} running; episodes {self.episodes_done}/{self.episodes_total} of this "
+            f"sweep; {rate:.2f} ep/s; ETA {eta}",
+            file=self.stream,
+            flush=True,
+        )
+
+    def finished(self, run_dir: str, done: bool = True) -> None:
         bar = self.bars.pop(run_dir, None)
         if bar is not None:
             bar.close()
-        self.overall.update(1)
+        self.by_dir.pop(run_dir, None)
+        self.runs_done += done
+        self.overall.set_description(f"sweep ({self.runs_done}/{self.runs_total} runs done)")
+        if self.enabled and not self.tty:
+            self._line()
 
     def close(self) -> None:
         for bar in self.bars.values():
             bar.close()
         self.overall.close()
+
+
+def _duration(seconds: float) -> str:
+    seconds = round(seconds)
+    if seconds < 60:
+        return f"{seconds} s"
+    if seconds < 3600:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
 
 
 def _drain(events: Any, prog: _Progress) -> None:
@@ -283,19 +367,28 @@ def run(
     summary = Summary(skipped=len(planned) - len(todo))
     start = time.perf_counter()
     prog = _Progress(todo, summary.skipped, progress)
+    notice = (
+        "stopping: each running run saves at the end of its current episode (Ctrl-C again "
+        "aborts at once, losing what its last checkpoint does not hold)"
+    )
     try:
-        n_workers = workers or os.cpu_count() or 1
-        items = plan_groups(todo, n_workers, batch, group_size)
-        if backend == "local":
-            results = _run_local(items, n_workers, prog)
-        elif backend == "ray":
-            results = _run_ray(items, address, prog)
-        else:
-            raise ValueError(f"unknown backend {backend!r}; valid: local, ray")
+        with stop_on_signals(notice) as stop:
+            n_workers = workers or os.cpu_count() or 1
+            items = plan_groups(todo, n_workers, batch, group_size)
+            if backend == "local":
+                results = _run_local(items, n_workers, prog, stop)
+            elif backend == "ray":
+                results = _run_ray(items, address, prog)
+            else:
+                raise ValueError(f"unknown backend {backend!r}; valid: local, ray")
         for r in results:
             summary.run_s += r["wall_s"]
             if r["status"] == "failed":
                 summary.failed += 1
+            elif r["status"] == "interrupted":
+                summary.interrupted[r["run_dir"]] = int(r["episode"])
+            elif r["status"] == "not started":
+                summary.not_started += 1
             else:
                 summary.done += 1
                 summary.diverged += bool(r["diverged"])
@@ -320,12 +413,12 @@ def _refuse_stale(planned: list[PlannedRun]) -> None:
         raise StaleRunError(f"{len(stale)} stored run(s) are stale:\n" + "\n".join(stale))
 
 
-def _submit(submit, item: list[PlannedRun], events: Any):
+def _submit(submit, item: list[PlannedRun], events: Any, stop: Any = None):
     if not _is_group(item):
         p = item[0]
-        return submit(_execute, p.spec, p.run_dir, events, p.imports)
+        return submit(_execute, p.spec, p.run_dir, events, p.imports, stop)
     return submit(_execute_group, [p.spec for p in item], [p.run_dir for p in item], events,
-                  item[0].imports)  # fmt: skip
+                  item[0].imports, stop)  # fmt: skip
 
 
 def _is_group(item: list[PlannedRun]) -> bool:
@@ -370,30 +463,56 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
 
 
-def _run_local(items: list[list[PlannedRun]], workers: int, prog: _Progress) -> list[dict]:
+def _worker_init(parent: int) -> None:
+    """A worker (or the event queue's server): it ends with the runner (:func:`_die_with_parent`)
+    and leaves SIGINT / SIGTERM to the runner, which asks it to stop at an episode boundary: a
+    Ctrl-C reaches the whole process group, and would otherwise kill it mid-step."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _die_with_parent(parent)
+
+
+def _run_local(
+    items: list[list[PlannedRun]], workers: int, prog: _Progress, stop: Any = None
+) -> list[dict]:
+    """Run ``items`` on a local process pool. Once ``stop()`` is True, the workers are told to
+    stop at their runs' next episode boundary and items not started yet are left out (reported
+    with status ``not started``)."""
     if not items:
         return []
     ctx = mp.get_context("spawn")  # no forked torch / pybullet state in the workers
     results = []
     manager = SyncManager(ctx=ctx)  # the event queue's server process: it ends with us too
-    manager.start(_die_with_parent, (os.getpid(),))
+    manager.start(_worker_init, (os.getpid(),))
     with manager:
-        events = manager.Queue()
+        events, stop_event = manager.Queue(), manager.Event()
         with ProcessPoolExecutor(
             max_workers=min(workers, len(items)),
             mp_context=ctx,
-            initializer=_die_with_parent,
+            initializer=_worker_init,
             initargs=(os.getpid(),),
         ) as pool:
-            pending = {_submit(pool.submit, item, events) for item in items}
+            futures = {_submit(pool.submit, item, events, stop_event): item for item in items}
+            pending = set(futures)
             while pending:
                 finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
                 _drain(events, prog)
+                if stop is not None and stop() and not stop_event.is_set():
+                    stop_event.set()
+                    for fut in list(pending):
+                        if fut.cancel():
+                            pending.discard(fut)
+                            results += [{"run_dir": str(p.run_dir), "status": "not started",
+                                         "wall_s": 0.0} for p in futures[fut]]  # fmt: skip
                 for fut in finished:
+                    if fut.cancelled():
+                        continue
                     out = fut.result()
                     for result in out if isinstance(out, list) else [out]:
                         results.append(result)
-                        prog.finished(result["run_dir"])
+                        prog.finished(result["run_dir"], result["status"] != "interrupted")
         _drain(events, prog)
     return results
 
@@ -448,6 +567,36 @@ def _drain_ray(events: Any, prog: _Progress) -> None:
             prog.episode(*payload)
 
 
+def status_rows(results_dir: Path) -> list[dict[str, Any]]:
+    """One row per run below ``results_dir``, from its store files only: status, task, method,
+    seed, episodes saved of the run's total, and the mean score of the last ones saved (the
+    task's success window: the final score of a finished run)."""
+    import json
+
+    import pandas as pd
+
+    import tasks
+
+    rows = []
+    for run_dir in store.iter_runs(results_dir):
+        run = json.loads((run_dir / store.SPEC).read_text()).get("run", {})
+        file = run_dir / store.EPISODES
+        scores = pd.read_parquet(file, columns=["score"])["score"] if file.exists() else None
+        try:
+            window = tasks.get(run.get("task")).success.window
+        except KeyError:
+            window = 30
+        rows.append({
+            "status": store.run_status(run_dir), "task": run.get("task"),
+            "method": run.get("method"), "seed": run.get("seed"),
+            "episodes": f"{0 if scores is None else len(scores)}/{run.get('episodes')}",
+            "score": None if scores is None or not len(scores) else
+            float(scores.tail(window).mean()),
+            "window": window, "path": run_dir,
+        })  # fmt: skip
+    return rows
+
+
 def progress_line(run_dir: Path) -> str:
     """One line on how far a run has come, from its store files only: task, method, seed and the
     training episodes saved (written at every checkpoint, so a running run is up to
@@ -473,5 +622,5 @@ def status(results_dir: Path) -> dict[str, list[Path]]:
     """Runs below ``results_dir`` grouped as done / incomplete / failed."""
     groups: dict[str, list[Path]] = {"done": [], "incomplete": [], "failed": []}
     for run_dir in store.iter_runs(results_dir):
-        groups[store._status(run_dir)].append(run_dir)
+        groups[store.run_status(run_dir)].append(run_dir)
     return groups

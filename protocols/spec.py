@@ -15,7 +15,7 @@ Schema (every key but ``name``, ``tasks``, ``methods`` has a default)::
     methods = ["fffb"]
     seeds = 30                          # a count (seeds 0..n-1) or a list of seeds
     episodes = 300
-    checkpoint_every = 50               # save agent state every K episodes (0: never)
+    checkpoint_every = 50               # save agent state every K episodes (default 25; 0: never)
     max_episode_steps = 1000            # optional: override the tasks' episode limit
     imports = ["my_task.py"]            # optional: modules that register tasks / methods /
                                         # presets (a .py path relative to this file, or a
@@ -68,6 +68,9 @@ from protocols import failures, methods
 __all__ = ["EvalSpec", "FailureEntry", "Protocol", "ProtocolError", "load", "loads"]
 
 POLICIES = ("composed", "fb", "ff")
+#: episodes between checkpoints when a protocol does not say (0 would lose a killed run's work;
+#: a run also saves at the episode boundary where Ctrl-C or SIGTERM stops it)
+DEFAULT_CHECKPOINT_EVERY = 25
 
 _TOP = {
     "name",
@@ -303,7 +306,9 @@ def loads(
     else:
         seeds = tuple(range(check.int_(seeds, "seeds", 1)))
     episodes = check.int_(raw.get("episodes", 100), "episodes", 1)
-    checkpoint_every = check.int_(raw.get("checkpoint_every", 0), "checkpoint_every", 0)
+    checkpoint_every = check.int_(
+        raw.get("checkpoint_every", DEFAULT_CHECKPOINT_EVERY), "checkpoint_every", 0
+    )
     limit = raw.get("max_episode_steps")
     if limit is not None:
         limit = check.int_(limit, "max_episode_steps", 1)

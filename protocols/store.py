@@ -33,6 +33,7 @@ __all__ = [
     "EVALS",
     "SPEC",
     "Results",
+    "RunDirError",
     "atomic_write_bytes",
     "is_done",
     "iter_runs",
@@ -41,6 +42,7 @@ __all__ = [
     "prepare_run_dir",
     "provenance",
     "run_id",
+    "run_status",
     "write_json",
     "write_parquet",
 ]
@@ -67,6 +69,13 @@ _PACKAGES = (
 )
 
 
+def _file_mode() -> int:
+    """The mode a file created now gets from the user's umask (``mkstemp`` makes 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
     path = Path(path)
@@ -77,17 +86,48 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def prepare_run_dir(run_dir: Path) -> Path:
+class RunDirError(ValueError):
+    """A directory given for a run holds something else: another run, or files of no run."""
+
+
+def prepare_run_dir(run_dir: Path, run_id: str | None = None) -> Path:
     """Create ``run_dir`` and remove the temporary files of writes that a killed process left
     behind (``atomic_write_bytes`` / ``write_parquet`` name them ``.<name>.*.tmp``); one process
-    writes a run at a time, so any such file found at start is stale."""
+    writes a run at a time, so any such file found at start is stale.
+
+    With ``run_id``, raise :class:`RunDirError` (touching nothing) unless ``run_dir`` is new,
+    empty, or holds that run (its ``spec.json`` has that id): a directory of another run, or
+    one with files but no ``spec.json``, is never written into."""
     run_dir = Path(run_dir)
+    if run_id is not None and run_dir.exists():
+        if not run_dir.is_dir():
+            raise RunDirError(f"{run_dir} is a file, not a run directory")
+        spec_path = run_dir / SPEC
+        if spec_path.exists():
+            try:
+                held = json.loads(spec_path.read_text()).get("run_id")
+            except (OSError, ValueError) as err:
+                raise RunDirError(f"{run_dir} holds an unreadable {SPEC} ({err})") from None
+            if held != run_id:
+                raise RunDirError(
+                    f"{run_dir} holds another run (run id {held}, this run's is {run_id}); "
+                    "nothing was written: give an empty or new directory"
+                )
+        else:
+            other = sorted(p.name for p in run_dir.iterdir() if not p.name.endswith(".tmp"))
+            if other:
+                shown = ", ".join(other[:5]) + (", ..." if len(other) > 5 else "")
+                raise RunDirError(
+                    f"{run_dir} is not empty and holds no run ({shown}); nothing was written: "
+                    "give an empty or new directory"
+                )
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in run_dir.glob(".*.tmp"):
         stale.unlink(missing_ok=True)
@@ -107,6 +147,7 @@ def write_parquet(path: Path, frame: pd.DataFrame) -> None:
     os.close(fd)
     try:
         frame.to_parquet(tmp, index=False)
+        os.chmod(tmp, _file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -185,7 +226,8 @@ class Results:
     evals: pd.DataFrame
 
 
-def _status(run_dir: Path) -> str:
+def run_status(run_dir: Path) -> str:
+    """``done``, ``failed`` (an ``error.json``) or ``incomplete``."""
     if is_done(run_dir):
         return "done"
     if (run_dir / ERROR).exists():
@@ -199,7 +241,7 @@ def load(results_dir: Path, *, include_incomplete: bool = True) -> Results:
     for run_dir in iter_runs(results_dir):
         spec = json.loads((run_dir / SPEC).read_text())
         run = spec.get("run", spec)
-        status = _status(run_dir)
+        status = run_status(run_dir)
         if status != "done" and not include_incomplete:
             continue
         flat = {k: v for k, v in run.items() if not isinstance(v, dict | list)}

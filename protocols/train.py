@@ -35,9 +35,11 @@ __all__ = [
     "StaleRunError",
     "agent_seed",
     "check_config",
+    "computation",
     "episode_seed",
     "eval_seed",
     "evaluate",
+    "finished_result",
     "is_finite_agent",
     "method_overrides",
     "run_episode",
@@ -64,9 +66,10 @@ class RunSpec:
     #: evaluation schedule: ``{"every", "episodes", "policies", "failures": [{"name", "spec"}]}``
     #: (``protocols.spec.EvalSpec.to_dict``); None: no evaluation
     eval: dict[str, Any] | None = None
-    #: save the agent every K episodes so an interrupted run resumes (0: never); not part of the
-    #: run's identity, since it does not change the result
-    checkpoint_every: int = 0
+    #: save the agent every K episodes so an interrupted run resumes (0: never; a stop request
+    #: saves too, :mod:`protocols.interrupt`); not part of the run's identity, since it does not
+    #: change the result
+    checkpoint_every: int = 25
 
     def __post_init__(self) -> None:
         tasks.get(self.task)  # unknown names fail here, listing the valid ones
@@ -96,6 +99,18 @@ class RunResult:
     run_dir: Path
     episodes: pd.DataFrame
     diverged: bool
+    #: True when the run was found done and nothing was trained
+    already_done: bool = False
+    #: the episode count at which a stop request ended the run early (checkpoint saved there)
+    interrupted_at: int | None = None
+
+
+def finished_result(run_dir: Path) -> RunResult:
+    """The result of a run already ``done`` in ``run_dir``, read from its files."""
+    episodes = pd.read_parquet(Path(run_dir) / store.EPISODES)
+    diverged = bool(episodes["diverged"].any()) if "diverged" in episodes else False
+    return RunResult(run_dir=Path(run_dir), episodes=episodes, diverged=diverged,
+                     already_done=True)  # fmt: skip
 
 
 def _derive(seed: int, *key: int) -> int:
@@ -164,37 +179,69 @@ def _recorded_run(run_dir: Path, spec: RunSpec) -> dict[str, Any] | None:
     return recorded if recorded.get("run_id") == spec.run_id else None
 
 
+def computation(spec: RunSpec) -> dict[str, Any]:
+    """How ``spec``'s numbers are computed in this process, beyond its configuration: the kernels
+    of the seed-batched method (``fused``: :mod:`fffb.fused`, or ``eager``; the same for a run
+    alone and in a group of any size), ATen's CPU capability (SIMD width: AVX2 and AVX-512
+    round some functions differently) and the torch version. A seed's numbers depend on these
+    and on nothing else of the machine or the batch; ``spec.json`` records them per session."""
+    from fffb import fused
+
+    batchable = methods.batchable(spec.method)
+    return {
+        "kernels": "fused" if batchable and fused.enabled_by_default() else "eager",
+        "cpu_capability": torch.backends.cpu.get_cpu_capability().lower(),
+        "torch": torch.__version__,
+    }
+
+
 def check_config(run_dir: Path, spec: RunSpec, recorded: dict[str, Any] | None = None) -> None:
     """Raise :class:`StaleRunError` if ``run_dir`` holds ``spec``'s run trained (in any of its
-    sessions) under a method configuration other than the one ``spec`` builds today
-    (``recorded``: its ``spec.json``, when the caller has read it already).
+    sessions) under a method configuration, or computed in a way (:func:`computation`), other
+    than the one this process would use (``recorded``: its ``spec.json``, when the caller has
+    read it already).
 
     The run id hashes the protocol's overrides, not the defaults, so after a default changes
     (e.g. ``lstm_lr_scale``) a store's old run still carries the id the protocol expects: skipped
-    as done or resumed from its checkpoint, it would mix two configurations silently. Runs stored
-    before configurations were recorded carry none and are not checked."""
+    as done or resumed from its checkpoint, it would mix two configurations silently. Likewise
+    a run computed with other kernels, on a CPU of another SIMD width or with another torch has
+    other numbers than this process would give it: resumed, its episodes would mix two
+    computations; reused, the store would hold a run that this machine cannot reproduce. Runs
+    stored before configurations (or computations) were recorded carry none and are not
+    checked for them."""
     previous = recorded if recorded is not None else _recorded_run(run_dir, spec)
     if previous is None:
         return
+    sessions = [previous, *previous.get("resumed", [])]
+    what = f"{run_dir} ({spec.task} {spec.method} seed {spec.seed})"
     now = run_config(spec)
-    if now is None:
-        return
-    configs = [previous.get("config")] + [r.get("config") for r in previous.get("resumed", [])]
-    for old in configs:
-        if old is None or old == now:
+    for old in (s.get("config") for s in sessions):
+        if now is None or old is None or old == now:
             continue
-        changed = ", ".join(
-            f"{k}: {old.get(k)!r} then, {now.get(k)!r} now"
-            for k in sorted(set(old) | set(now))
-            if old.get(k) != now.get(k)
-        )
         raise StaleRunError(
-            f"{run_dir} ({spec.task} {spec.method} seed {spec.seed}) was trained under another "
-            f"{spec.method} configuration than this code builds ({changed}); its run id covers "
-            "only the protocol's overrides, so it would pass for this run. Delete the run "
-            "directory to train it under the current configuration, or write to a new store "
-            "(--out)."
+            f"{what} was trained under another {spec.method} configuration than this code builds "
+            f"({_changes(old, now)}); its run id covers only the protocol's overrides, so it "
+            "would pass for this run. Delete the run directory to train it under the current "
+            "configuration, or write to a new store (--out)."
         )
+    how = computation(spec)
+    for old in (s.get("computation") for s in sessions):
+        if old is None or old == how:
+            continue
+        raise StaleRunError(
+            f"{what} was computed another way than this process would compute it "
+            f"({_changes(old, how)}); its numbers would not be this machine's. Run it where it "
+            "was computed (for kernels: FFFB_FUSED=0 selects eager, unset selects fused), "
+            "delete the run directory, or write to a new store (--out)."
+        )
+
+
+def _changes(old: dict[str, Any], now: dict[str, Any]) -> str:
+    return ", ".join(
+        f"{k}: {old.get(k)!r} then, {now.get(k)!r} now"
+        for k in sorted(set(old) | set(now))
+        if old.get(k) != now.get(k)
+    )
 
 
 def resume_point(out: Path, spec: RunSpec) -> Path | None:
@@ -212,7 +259,7 @@ def record_session(out: Path, spec: RunSpec, start_episode: int) -> None:
     """Write ``spec.json`` for a run starting at episode 0, or append this session (its
     configuration, commit and versions) to ``resumed`` for a run resumed at ``start_episode``,
     so a report can tell which code trained which episodes."""
-    session = {"config": run_config(spec), **store.provenance()}
+    session = {"config": run_config(spec), "computation": computation(spec), **store.provenance()}
     path = Path(out) / store.SPEC
     if start_episode == 0:
         store.write_json(path, {"run_id": spec.run_id, "run": spec.to_dict(), **session})
@@ -335,6 +382,7 @@ def train_run(
     *,
     progress: Callable[[dict[str, Any]], None] | None = None,
     stop_after: int | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> RunResult:
     """Train ``spec`` online and write it to ``out`` (the run directory).
 
@@ -342,12 +390,28 @@ def train_run(
     holding a checkpoint of the same spec resumes from it: the result is the same as an
     uninterrupted run's (wall times aside). ``stop_after`` ends the process-free part early
     (tests use it to simulate an interruption); the run is then left without ``done``.
+    ``should_stop`` (:mod:`protocols.interrupt`) is polled at every episode boundary: once it
+    returns True the run saves a checkpoint there (after the evaluation due there, if any) and
+    returns with ``interrupted_at`` set, whatever ``checkpoint_every`` is.
+
+    A method with a seed-batched implementation (the method and its ablations) is trained as a
+    group of one seed by :func:`protocols.batched.train_group`: the same code and kernels as in
+    any sweep, so a seed's numbers are the same alone and batched.
     """
     from protocols import methods as registry
 
-    torch.set_num_threads(1)
     out = Path(out)
-    store.prepare_run_dir(out)
+    store.prepare_run_dir(out, spec.run_id)  # another run's directory is refused, untouched
+    if store.is_done(out):
+        check_config(out, spec)
+        return finished_result(out)
+    if registry.batchable(spec.method):
+        from protocols.batched import train_group
+
+        each = None if progress is None else (lambda _i, row: progress(row))
+        return train_group([spec], [out], progress=each, stop_after=stop_after,
+                           should_stop=should_stop)[0]  # fmt: skip
+    torch.set_num_threads(1)
     checkpoint = resume_point(out, spec)  # before anything is built: a stale run fails fast
     env = make_env(spec)
     agent = methods.make(
@@ -399,12 +463,16 @@ def train_run(
         trained = episode + 1
         if _eval_due(spec.eval, trained, spec.episodes):
             eval_rows += evaluate(agent, eval_envs, spec.eval, spec.seed, trained, modes)
-        if (
-            spec.checkpoint_every
-            and trained % spec.checkpoint_every == 0
-            and trained < spec.episodes
-        ):
+        due = bool(spec.checkpoint_every) and trained % spec.checkpoint_every == 0
+        stop = should_stop is not None and should_stop()
+        if (due or stop) and trained < spec.episodes:
             _save_checkpoint(out, trained, agent, rows, eval_rows)
+            if stop:
+                env.close()
+                for eval_env in eval_envs.values():
+                    eval_env.close()
+                return RunResult(run_dir=out, episodes=pd.DataFrame(rows), diverged=False,
+                                 interrupted_at=trained)  # fmt: skip
     env.close()
     for eval_env in eval_envs.values():
         eval_env.close()

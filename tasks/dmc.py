@@ -32,6 +32,8 @@ _TABLE = Path(__file__).with_name("dmc_table.json")
 SUCCESS_FRACTION = 0.8
 #: episode limit for the tasks whose suite time limit is infinite (``lqr``)
 DEFAULT_LIMIT = 1000
+#: the seed of what a task draws when it is built (see :func:`make_dmc`)
+MODEL_SEED = 0
 
 
 def _gym_id(domain: str, task: str) -> str:
@@ -39,23 +41,34 @@ def _gym_id(domain: str, task: str) -> str:
 
 
 def make_dmc(domain: str, task: str, max_episode_steps: int = 1000, **kwargs: Any) -> gym.Env:
-    """``dm_control.suite`` ``domain``/``task`` through shimmy, observation flattened."""
+    """``dm_control.suite`` ``domain``/``task`` through shimmy, observation flattened.
+
+    The task is built with ``task_kwargs={"random": MODEL_SEED}`` unless given: some tasks draw
+    their system when built (``lqr``: the joints' stiffness and damping), from a generator that
+    is otherwise unseeded, so two envs of one name would be two different systems. Episodes are
+    then seeded by ``reset(seed=...)`` as for every task."""
     os.environ.setdefault("MUJOCO_GL", "disable")  # no display here; rendering is not used
     import shimmy  # noqa: F401  (registers dm_control/*)
 
+    registered = gym.spec(_gym_id(domain, task)).kwargs.get("task_kwargs") or {}
+    kwargs["task_kwargs"] = {"random": MODEL_SEED, **registered, **kwargs.get("task_kwargs", {})}
     env = gym.make(_gym_id(domain, task), max_episode_steps=max_episode_steps, **kwargs)
     return gym.wrappers.FlattenObservation(env)
 
 
 def read_labels(space: gym.spaces.Dict) -> tuple[str, ...]:
-    """Labels of the flattened observation, in the order ``FlattenObservation`` lays it out."""
+    """Labels of the flattened observation, in the order ``FlattenObservation`` lays it out: a
+    scalar keeps its key, a vector entry is ``key_i``, a matrix entry (e.g. the manipulator's
+    ``arm_pos``, 8 x 2) ``key_i_j`` in row-major order."""
+    import itertools
+
     labels: list[str] = []
     for key, sub in space.spaces.items():
-        size = int(sub.shape[0]) if sub.shape else 1
         if not sub.shape:
             labels.append(key)
-        else:
-            labels.extend(f"{key}_{i}" for i in range(size))
+            continue
+        for index in itertools.product(*(range(n) for n in sub.shape)):
+            labels.append("_".join([key, *map(str, index)]))
     return tuple(labels)
 
 
@@ -108,7 +121,8 @@ def _register_all() -> None:
         )
 
 
-_register_all()
+if __name__ != "__main__":  # run as a script, the package has registered the tasks already
+    _register_all()
 
 if __name__ == "__main__":
     _TABLE.write_text(json.dumps(build_table(), indent=1) + "\n")

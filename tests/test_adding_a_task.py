@@ -46,6 +46,9 @@ def test_follow_the_guide(tmp_path):
     assert "theta_dot" in outputs[0]
     assert "gyro-dropout" in outputs[1]
     assert "2 done, 0 incomplete, 0 failed" in outputs[3]
+    assert "not in the task registry" not in outputs[4]
+    report = (tmp_path / "results" / "pendulum-demo" / "report" / "report.md").read_text()
+    assert "pendulum" in report and "not in the task registry" not in report
     runs = list((tmp_path / "results" / "pendulum-demo").glob("*/done"))
     assert len(runs) == 2
     evals = pd.concat(pd.read_parquet(r.parent / "evals.parquet") for r in runs)

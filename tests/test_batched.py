@@ -1,20 +1,18 @@
 """The seed-batched method (fffb.method.BatchedFFFB) against the single-seed reference.
 
-Bit-level reproducibility and SIMD: ATen's vectorised kernels compute transcendental functions
-(exp in SiLU / softplus, tanh, log, ...) differently in their vector body and their scalar tail,
-and where a seed's elements fall relative to that split depends on how many seeds share the
-tensor. The online method is chaotic in float rounding (LaProp normalises near-zero gradients to
-O(1) steps), so a 1-ulp difference grows to O(1) within a few hundred steps. Under
-``ATEN_CPU_CAPABILITY=default`` every kernel is scalar, results no longer depend on N, and the
-batched agent reproduces the single-seed reference exactly; those tests rerun themselves in a
-subprocess with that setting (``scalar_kernels``). With the native kernels, N = 1 reproduces the
-native reference exactly, and N > 1 agrees to float rounding over the first steps.
+Batch invariance (fffb.invariant; tests/test_invariant.py): a seed's numbers do not depend on how
+many seeds share its tensors, so every equivalence here (alone vs beside others, waiting vs not,
+batch vs single agent, group vs single runs, batched vs unbatched sweep) holds bit for bit with
+the machine's own SIMD kernels.
+
+The reference trajectories (tests/data) were recorded with the single-seed implementation of
+bb2ec43, an independent code of the same equations. The batch-invariant functions round a few
+ulp differently from ATen's (log1p, softplus, sigmoid), and the online method is chaotic in float
+rounding (LaProp normalises near-zero gradients to O(1) steps), so the batched code agrees with
+that reference to float rounding over the first steps, not over the whole trajectory.
 """
 
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,22 +29,8 @@ ABLATIONS = {"fffb": {}, "fffb-no-reg": {"beta_a": 0.0}, "fffb-sum": {"compositi
              "fffb-full-graph": {"eta": 1.0}, "fffb-mse-value": {"value_loss": "mse"}}  # fmt: skip
 LOW, HIGH = np.array([-1.0], dtype=np.float32), np.array([1.0], dtype=np.float32)
 CAPABILITY = torch.backends.cpu.get_cpu_capability().lower()
-
-
-@pytest.fixture
-def scalar_kernels(request):
-    """Run the test body under ATEN_CPU_CAPABILITY=default: in a subprocess unless this process
-    already is; yields False in the parent (the subprocess did the work and passed)."""
-    if CAPABILITY == "default":
-        yield True
-        return
-    env = {**os.environ, "ATEN_CPU_CAPABILITY": "default"}
-    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-           request.node.nodeid]  # fmt: skip
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=root)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    yield False
+#: steps over which the batched code agrees with the bb2ec43 reference to float rounding
+FIRST_STEPS = 10
 
 
 def reference(method: str, capability: str):
@@ -93,52 +77,39 @@ def max_rel_error(ref, seeds, actions, metrics):
 
 # ---------------------------------------------------------------- the reference trajectories
 @pytest.mark.parametrize("method", list(ABLATIONS))
-def test_batched_n3_reproduces_each_seeds_reference(method, scalar_kernels):
-    """N = 3 seeds in one batch, from step 0: each seed's actions and every metric equal the
-    single-seed reference (recorded at bb2ec43 under scalar kernels)."""
-    if not scalar_kernels:
-        return
+def test_batched_n3_agrees_with_each_seeds_reference(method):
+    """N = 3 seeds in one batch, from step 0: each seed's actions and every metric agree with the
+    bb2ec43 single-seed reference (scalar-kernel recording) over the first steps."""
     ref = reference(method, "default")
     seeds = [int(s) for s in ref["seeds"]]
-    actions, metrics = replay(ref, seeds, method)
+    actions, metrics = replay(ref, seeds, method, steps=FIRST_STEPS)
     assert set(metrics) == {k[len("s0_metric_") :] for k in ref.files if k.startswith("s0_metric_")}
-    assert max_rel_error(ref, seeds, actions, metrics) <= 1e-5
+    assert max_rel_error(ref, seeds, actions, metrics) <= 1e-4
 
 
-def test_single_seed_agent_reproduces_the_native_reference():
-    """FFFBAgent (the N = 1 case) with the machine's own kernels: the whole reference."""
+def test_single_seed_agent_agrees_with_the_native_reference():
+    """FFFBAgent (the N = 1 case) with the machine's own kernels, over the first steps."""
     ref = reference("fffb", CAPABILITY)
     for seed in [int(s) for s in ref["seeds"]]:
         agent = FFFBAgent(5, LOW, HIGH, seed)
-        steps = ref[f"s{seed}_obs"].shape[0]
-        for t in range(steps):
+        for t in range(FIRST_STEPS):
             if ref[f"s{seed}_reset"][t]:
                 agent.reset()
             a = agent.act(ref[f"s{seed}_obs"][t])
             m = agent.observe(ref[f"s{seed}_obs"][t], a, float(ref[f"s{seed}_reward"][t]),
                               ref[f"s{seed}_next_obs"][t], bool(ref[f"s{seed}_terminated"][t]),
                               bool(ref[f"s{seed}_truncated"][t]))  # fmt: skip
-            assert np.array_equal(a, ref[f"s{seed}_action"][t]), (seed, t)
+            assert a == pytest.approx(ref[f"s{seed}_action"][t], rel=1e-4, abs=1e-6), (seed, t)
             for k, v in m.items():
-                assert v == pytest.approx(ref[f"s{seed}_metric_{k}"][t], rel=1e-5, abs=1e-9), (
+                assert v == pytest.approx(ref[f"s{seed}_metric_{k}"][t], rel=1e-4, abs=1e-6), (
                     seed,
                     t,
                     k,
                 )
 
 
-def test_native_kernels_n3_agrees_over_the_first_steps():
-    """With the native SIMD kernels, batching changes only float rounding (see module doc)."""
-    ref = reference("fffb", CAPABILITY)
-    seeds = [int(s) for s in ref["seeds"]]
-    actions, metrics = replay(ref, seeds, "fffb", steps=3)
-    assert max_rel_error(ref, seeds, actions, metrics) <= 1e-4
-
-
 # ---------------------------------------------------------------- seed independence
-def test_seed_alone_equals_seed_beside_others(scalar_kernels):
-    if not scalar_kernels:
-        return
+def test_seed_alone_equals_seed_beside_others():
     ref = reference("fffb", "default")
     a3, m3 = replay(ref, [0, 1, 2], "fffb", steps=120)
     a1, m1 = replay(ref, [1], "fffb", steps=120)
@@ -262,11 +233,9 @@ def test_dead_seeds_do_not_change():
                      [False] * 3)  # fmt: skip
 
 
-def test_waiting_then_resuming_equals_never_waiting(scalar_kernels):
+def test_waiting_then_resuming_equals_never_waiting():
     """A seed that waits k steps and then goes on gives the same steps as one that never
     waited (the waiting changed nothing, the others' steps do not leak into it)."""
-    if not scalar_kernels:
-        return
     alone = BatchedFFFB(5, LOW, HIGH, [1])
     want = [_step(alone, t) for t in range(6)]
     core = BatchedFFFB(5, LOW, HIGH, [0, 1])
@@ -291,10 +260,8 @@ def _step_pair(core, t, live):
     return core.observe(obs, a, np.ones(2), nxt, np.zeros(2, bool), np.zeros(2, bool), live=live)
 
 
-def test_seed_state_moves_between_batch_and_single_agent(scalar_kernels):
+def test_seed_state_moves_between_batch_and_single_agent():
     """seed_state(i) is an FFFBAgent state; load_seed_state and select keep the trajectory."""
-    if not scalar_kernels:
-        return
     core = BatchedFFFB(5, LOW, HIGH, [4, 5, 6])
     for t in range(5):
         _step(core, t)
@@ -335,10 +302,8 @@ def _frames(run_dir):
     return episodes, (pd.read_parquet(evals_path) if evals_path.exists() else None)
 
 
-def test_group_writes_what_single_runs_write(tmp_path, scalar_kernels):
+def test_group_writes_what_single_runs_write(tmp_path):
     """train_group of 3 seeds == train_run of each seed: same files, same episodes and evals."""
-    if not scalar_kernels:
-        return
     import pandas as pd
 
     from protocols import store
@@ -379,10 +344,8 @@ def test_group_resume_gives_the_identical_result(tmp_path):
         assert not (b / "checkpoint.pt").exists()
 
 
-def test_single_run_checkpoint_resumes_in_a_group_and_back(tmp_path, scalar_kernels):
+def test_single_run_checkpoint_resumes_in_a_group_and_back(tmp_path):
     """The checkpoint format is the same: a run cut by train_run resumes in a group."""
-    if not scalar_kernels:
-        return
     import pandas as pd
 
     from protocols.batched import train_group
@@ -421,11 +384,9 @@ def test_plan_groups_splits_for_the_workers(monkeypatch, tmp_path):
     assert sum(len(i) for i in items if i.batched) == 4
 
 
-def test_runner_batched_and_unbatched_write_the_same_store(tmp_path, scalar_kernels):
+def test_runner_batched_and_unbatched_write_the_same_store(tmp_path):
     """The smoke protocol through the runner, batched and --no-batch: the same run ids, files
     and results."""
-    if not scalar_kernels:
-        return
     import pandas as pd
 
     from protocols import runner, spec, store

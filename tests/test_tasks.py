@@ -73,6 +73,37 @@ def test_same_seed_same_trajectory(name):
         np.testing.assert_array_equal(a, b)
 
 
+#: tasks whose reset needs an OpenGL context (MUJOCO_GL=egl or osmesa): quadruped-escape uploads
+#: its terrain's height field to the renderer; the tests run with MUJOCO_GL=disable
+NEEDS_GL = {"dmc/quadruped-escape"}
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_every_task_replays_under_one_seed(name):
+    """Every registered task, two envs made by ``tasks.make``: the same reset seed and actions give
+    the same first steps (a task that draws its system when built, e.g. dm-control's LQR, must
+    draw it the same way each time)."""
+    if name in NEEDS_GL:
+        pytest.skip("its reset needs an OpenGL context (MUJOCO_GL=egl or osmesa)")
+    spec = tasks.get(name)
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(10, spec.action_size))
+    runs = []
+    for _ in range(2):
+        env = tasks.make(name)
+        obs, _ = env.reset(seed=7)
+        steps = [obs]
+        for a in actions.astype(np.float32):
+            obs, reward, terminated, truncated, _ = env.step(a)
+            steps.append(np.append(obs, reward))
+            if terminated or truncated:
+                break
+        runs.append(steps)
+        env.close()
+    assert len(runs[0]) == len(runs[1])
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_different_seed_different_start():
     env = tasks.make("dmc/cartpole-swingup")
     a, _ = env.reset(seed=1)

@@ -1,0 +1,115 @@
+"""Batch-invariant math: each seed's numbers do not depend on how many seeds share a tensor.
+
+ATen's CPU kernels run a vectorised body and a scalar tail over the elements of a tensor, and some
+functions are computed differently in the two (``log1p``, ``softplus`` and ``silu`` here: a SIMD
+approximation in the body, libm in the tail). Where a seed's elements fall relative to that split
+depends on the batch, so such a function gives a seed different last bits alone, beside two
+seeds or beside ten, and the online method amplifies last-bit differences to O(1) within a few
+hundred steps. Reductions have the same problem in another form: a one-row reduction of a large
+tensor takes ATen's whole-tensor path (another summation order) where more rows take the per-row
+path.
+
+This module gives those functions and reductions in forms that round the same for every element
+whatever the batch, built only from kernels that compute each element identically in body and
+tail (checked on this CPU by ``tests/test_invariant.py``: exp, log, sigmoid, the arithmetic
+operators, and their backward passes). Every seed-batched part of the method and the baselines
+uses them, so a seed gives the same trajectory alone (``fffb train``), in any group of a sweep, and
+beside any other seeds.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["log1p", "row_reduce", "scalar_pow", "sigmoid", "silu", "softplus"]
+
+
+class _Log1p(torch.autograd.Function):
+    """ln(1 + x) by Goldberg's correction, ln(u) * x / (u - 1) with u = 1 + x rounded: accurate to a
+    few ulp for every x > -1 (x where u rounds to 1), from log and division only."""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        u = 1.0 + x
+        d = u - 1.0
+        safe = torch.where(d == 0, 1.0, d)
+        out = torch.log(u) * (x / safe)
+        return torch.where(d == 0, x, torch.where(torch.isinf(u), u, out))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return grad / (1.0 + x)
+
+
+def log1p(x: torch.Tensor) -> torch.Tensor:
+    """ln(1 + x), batch-invariant (``torch.log1p`` is not)."""
+    return _Log1p.apply(x)
+
+
+class _Sigmoid(torch.autograd.Function):
+    """1 / (1 + e^-x), and s (1 - s) for its derivative."""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return 1.0 / (1.0 + torch.exp(-x))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (s,) = ctx.saved_tensors
+        return grad * (s * (1.0 - s))
+
+
+def sigmoid(x: torch.Tensor) -> torch.Tensor:
+    """1 / (1 + e^-x), batch-invariant (``torch.sigmoid`` is not, for negative x)."""
+    return _Sigmoid.apply(x)
+
+
+class _Softplus(torch.autograd.Function):
+    """ln(1 + e^x), and x above 20 (``torch.nn.functional.softplus``'s threshold)."""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return torch.where(x > 20.0, x, _Log1p.forward(torch.exp(torch.clamp(x, max=20.0))))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return torch.where(x > 20.0, grad, grad * _Sigmoid.forward(x))
+
+
+def softplus(x: torch.Tensor) -> torch.Tensor:
+    """ln(1 + e^x), batch-invariant (``F.softplus`` is not)."""
+    return _Softplus.apply(x)
+
+
+def silu(x: torch.Tensor) -> torch.Tensor:
+    """x sigmoid(x), batch-invariant (``F.silu`` is not)."""
+    return x * sigmoid(x)
+
+
+def scalar_pow(base: float, exponent: torch.Tensor) -> torch.Tensor:
+    """base ** exponent [N] (float64), one Python power per element: ``pow`` of a tensor rounds
+    an element differently in the vector body and the scalar tail, and N decides which."""
+    return torch.tensor([base ** float(e) for e in exponent.tolist()], dtype=torch.float64)
+
+
+def row_reduce(fn, x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` for a per-row reduction ``fn`` of x [N, ...] (rows = seeds): a single row is
+    reduced as a row of two identical rows (a stride-0 view, no copy), so it takes the same
+    per-row path, and rounds the same, as every row of a larger batch."""
+    if x.shape[0] != 1:
+        return fn(x)
+    return fn(x.expand(2, *x.shape[1:]))[:1]
