@@ -145,12 +145,24 @@ def _split(w: _Writer, s: Section) -> None:
     split = tables.split_table(s)
     w.table(split, "split", "done runs split by the task's success rule")
     for _, row in split.iterrows():
+        has_w = (
+            "w" in s.episodes
+            and s.episodes.loc[
+                s.episodes["run_id"].isin(s.done.loc[s.done["method"] == row["method"], "run_id"]),
+                "w",
+            ]
+            .notna()
+            .any()
+        )
+        what = "score and mixture ratio w" if has_w else "score"
         w.figure(
             figures.learning(s, row["task"], row["method"]),
             f"{row['task']}-{row['method']}-learning",
-            f"{row['task']} / {row['method']}: score and mixture ratio w per training "
-            f"episode; Success ({row['successes']}) and Failure ({row['unsuccessful']}) "
-            "runs drawn separately, mean and 95% t-band over seeds.",
+            f"{row['task']} / {row['method']}: {what} per training episode; successful "
+            f"({row['successes']}) and unsuccessful ({row['unsuccessful']}: missed the success "
+            f"rule) runs drawn separately: each run a thin line, their mean a thick one, and, "
+            f"for groups of {figures.MIN_BAND_RUNS}+ runs, a 95% percentile-bootstrap band of "
+            "the mean.",
         )
     w.add(Heading("Decomposition of w into d, H_FB, H_FF (Fig. 6)", 3))
     drawn = 0
@@ -198,6 +210,11 @@ def _interval(point, lo, hi) -> str:
     return "-" if pd.isna(point) else f"{fmt(point)} [{fmt(lo)}, {fmt(hi)}]"
 
 
+#: below this many runs a bootstrap interval over runs is (nearly) their range: said beside it
+FEW_RUNS = 5
+FEW_RUNS_NOTE = "< 5 runs: the interval is about the runs' range"
+
+
 def _ablation_display(t: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(
         {
@@ -207,9 +224,13 @@ def _ablation_display(t: pd.DataFrame) -> pd.DataFrame:
             "successes": t["successes"],
             "success_rate": t["success_rate"],
             "final score IQM [95% CI]": [
-                _interval(*r)
-                for r in zip(
-                    t["final_score_iqm"], t["final_score_low"], t["final_score_high"], strict=True
+                _interval(*r) + (f" ({FEW_RUNS_NOTE})" if n < FEW_RUNS else "")
+                for *r, n in zip(
+                    t["final_score_iqm"],
+                    t["final_score_low"],
+                    t["final_score_high"],
+                    t["done"],
+                    strict=True,
                 )
             ],
             "episodes to threshold (median)": t["episodes_to_threshold"],
@@ -222,6 +243,15 @@ def _ablation_display(t: pd.DataFrame) -> pd.DataFrame:
             ],
         }
     )
+
+
+def _change(change: float, sd: float) -> str:
+    """A change in score with three significant digits (a -0.001 effect must not read -0.0)
+    and its spread over runs."""
+    if pd.isna(change):
+        return "-"
+    spread = "" if pd.isna(sd) else f" ± {sd:.2g}"
+    return f"{change:+.3g}{spread} (change)"
 
 
 def _robustness_display(t: pd.DataFrame) -> pd.DataFrame:
@@ -240,8 +270,10 @@ def _robustness_display(t: pd.DataFrame) -> pd.DataFrame:
         }
         row.update(
             {  # the ratio; where it is undefined (clean score not positive), the change
-                f: fmt(r, ".2f") if pd.notna(r) else ("-" if pd.isna(c) else f"{c:+.1f} (change)")
-                for f, r, c in zip(g["failure"], g["relative"], g["change"], strict=True)
+                f: fmt(r, ".2f") if pd.notna(r) else _change(c, sd)
+                for f, r, c, sd in zip(
+                    g["failure"], g["relative"], g["change"], g["change_sd"], strict=True
+                )
                 if f != "none"
             }
         )
@@ -257,7 +289,8 @@ def _robustness(w: _Writer, s: Section) -> None:
             "its mean score without failure on the same evaluation seeds (the same initial states "
             "and failure traces for every policy); relative = their ratio. Where the clean score "
             "is not positive (a cost, e.g. the snake's) a ratio reads backwards: the table shows "
-            "the change (score - clean score) instead. Baselines have the composed policy only."
+            "the change (score - clean score) instead, with its standard deviation over runs (±). "
+            "Baselines have the composed policy only."
         ),
     )
     table = tables.robustness_table(s)
@@ -267,11 +300,13 @@ def _robustness(w: _Writer, s: Section) -> None:
         "score / clean score per failure; the CSV has the mean scores",
         display=_robustness_display(table),
     )
+    per_run = tables.robustness_runs(s)
     for task in sorted(table["task"].unique()):
         w.figure(
-            figures.robustness(table, task),
+            figures.robustness(per_run, task),
             f"{task}-robustness",
-            f"{task}: score under each failure relative to the clean score.",
+            f"{task}: each run's mean score at its final evaluation (a point) under each failure, "
+            "per policy; bars: the mean over runs.",
         )
     sev = tables.severity_table(s, table)
     if len(sev):

@@ -27,7 +27,9 @@ from reports.data import Section, curves
 
 __all__ = ["ablation", "decomposition", "learning", "robustness", "save", "severity"]
 
-SPLIT_COLORS = {"Success": "#1f77b4", "Failure": "#d62728"}
+#: the success rule's two groups ("unsuccessful": missed the rule; in this suite a "failure" is a
+#: sensing failure)
+SPLIT_COLORS = {"successful": "#1f77b4", "unsuccessful": "#d62728"}
 POLICY_COLORS = {"composed": "#333333", "fb": "#1f77b4", "ff": "#ff7f0e"}
 LABELS = {
     "score": "score (sum of rewards)",
@@ -66,14 +68,15 @@ def save(fig: Figure, path: Path) -> Path:
     return path
 
 
-#: a t-band needs this many runs to say something (with 2 runs the 95% t-factor is 12.7 and the
-#: band swamps the axes); below it, and up to a handful of runs, each run is drawn as a thin line
-MIN_BAND_RUNS = 3
+#: a band needs this many runs to say something: with fewer, a bootstrap interval of the mean is
+#: little more than the runs' range, so only the runs themselves (thin lines) and their mean are
+#: drawn; up to MAX_THIN_LINES runs are drawn as thin lines beside any band
+MIN_BAND_RUNS = 5
 MAX_THIN_LINES = 10
 
 
 def _band(ax, x: np.ndarray, mat: np.ndarray, color: str, label: str) -> None:
-    mean, lo, hi, n = metrics.mean_band(mat)
+    mean, lo, hi, n = metrics.bootstrap_band(mat)
     xs = x[: mean.size]
     if mat.shape[0] <= MAX_THIN_LINES:
         for run in mat:
@@ -82,6 +85,13 @@ def _band(ax, x: np.ndarray, mat: np.ndarray, color: str, label: str) -> None:
     few = n < MIN_BAND_RUNS
     ax.fill_between(xs, np.where(few, np.nan, lo), np.where(few, np.nan, hi), color=color,
                     alpha=0.2, lw=0)  # fmt: skip
+
+
+def _episode_axis(ax) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("episode")
 
 
 @_styled
@@ -100,7 +110,8 @@ def _split_curves(
         return None
     fig = _figure(len(columns))
     ok = runs["success"].astype(bool)
-    groups = [("Success", list(runs.loc[ok, "run_id"])), ("Failure", list(runs.loc[~ok, "run_id"]))]
+    groups = [("successful", list(runs.loc[ok, "run_id"])),
+              ("unsuccessful", list(runs.loc[~ok, "run_id"]))]  # fmt: skip
     for ax, column in zip(fig.axes, columns, strict=True):
         for name, ids in groups:
             if ids:
@@ -116,12 +127,10 @@ def _split_curves(
             ax.axhline(threshold, color="grey", ls="--", lw=1, label=f"threshold {threshold:g}")
         if column == "w":
             ax.set_ylim(-0.02, 1.02)
-        ax.set_xlabel("episode")
+        _episode_axis(ax)
         ax.set_ylabel(LABELS.get(column, column))
         ax.legend(loc="best", fontsize="small")
-    thin = f", thin: each run (groups of up to {MAX_THIN_LINES})"
-    fig.suptitle(f"{task} / {method}: mean and 95% t-band over seeds (groups of "
-                 f"{MIN_BAND_RUNS}+ runs){thin}")  # fmt: skip
+    fig.suptitle(f"{task} / {method}", wrap=True)
     return fig
 
 
@@ -162,41 +171,33 @@ def ablation(table: pd.DataFrame, task: str) -> Figure | None:
     ax.set_yticks(y, [f"{m} (n={n})" for m, n in zip(rows["method"], rows["done"], strict=True)])
     ax.invert_yaxis()
     ax.set_xlabel("final-window score: IQM and 95% bootstrap CI")
-    ax.set_title(task)
+    ax.set_title(task, wrap=True)
     return fig
 
 
 @_styled
-def robustness(table: pd.DataFrame, task: str) -> Figure | None:
-    """Bars: one panel per method (rows), failures on x, one bar per policy."""
-    rows = table[(table["task"] == task) & (table["failure"] != "none")]
-    rows = rows[rows["relative"].notna()]
+def robustness(per_run: pd.DataFrame, task: str) -> Figure | None:
+    """Each run's final-evaluation score (a point) per failure and policy, one panel per method,
+    with the mean over runs (a bar); scores of any sign (``tables.robustness_runs``)."""
+    rows = per_run[per_run["task"] == task]
     if not len(rows):
         return None
     methods = list(dict.fromkeys(rows["method"]))
     failures = list(dict.fromkeys(rows["failure"]))
     fig = _figure(1, len(methods), width=max(5.0, 1.1 * len(failures) + 2.5), height=2.8)
-    top = max(1.05, float(rows["relative"].max()) * 1.05)
     for ax, method in zip(fig.axes, methods, strict=True):
         part = rows[rows["method"] == method]
         policies = list(dict.fromkeys(part["policy"]))
-        sns.barplot(
-            data=part,
-            x="failure",
-            y="relative",
-            hue="policy",
-            hue_order=policies,
-            order=failures,
-            palette=[POLICY_COLORS.get(p, "grey") for p in policies],
-            ax=ax,
-        )
-        ax.axhline(1.0, color="grey", ls="--", lw=1)
-        ax.set_ylim(0, top)
-        ax.set_ylabel("score / clean score")
+        palette = [POLICY_COLORS.get(p, "grey") for p in policies]
+        common = dict(data=part, x="failure", y="score", hue="policy", hue_order=policies,
+                      order=failures, palette=palette, ax=ax)  # fmt: skip
+        sns.barplot(**common, errorbar=None, alpha=0.35, legend=False)
+        sns.stripplot(**common, dodge=True, size=4, jitter=False, alpha=0.8, legend=True)
+        ax.set_ylabel("score per run")
         ax.set_xlabel("failure" if ax is fig.axes[-1] else "")
         ax.set_title(method, fontsize="medium")
         ax.legend(title="policy", loc="upper left", bbox_to_anchor=(1.01, 1), fontsize="small")
-    fig.suptitle(f"{task}: robustness at the final evaluation (same eval seeds)")
+    fig.suptitle(f"{task}: final evaluation, each run a point", wrap=True)
     return fig
 
 
@@ -224,5 +225,5 @@ def severity(table: pd.DataFrame, task: str) -> Figure | None:
         ax.set_xlabel(f"{part['param'].iloc[0]} ({family}; 0 = no failure)")
         ax.set_ylabel("score / clean score")
         ax.legend(fontsize="small")
-    fig.suptitle(f"{task}: robustness over failure severity")
+    fig.suptitle(f"{task}: robustness over failure severity", wrap=True)
     return fig

@@ -7,7 +7,9 @@ that stopped early (a diverged run). A 1-D ``scores`` array is one run's curve.
 * ``valid`` - a run's curve without its NaN tail
 * ``tail_mean`` - mean of the final ``window`` values of a curve (the success window)
 * ``first_reach`` - episodes trained when the rolling ``window`` mean first reaches a threshold
-* ``mean_band`` - per-episode mean over runs with a 95% t-interval (the figures' bands)
+* ``mean_band`` - per-episode mean over runs with a 95% t-interval
+* ``bootstrap_band`` - per-episode mean over runs with a percentile-bootstrap interval (the
+  figures' bands)
 * ``peak_of_mean`` - max over episodes of the across-run mean
 * ``ratio_of_means`` - mean(x) / mean(y), NaN when undefined
 * ``relative_score`` - a score relative to its clean score, NaN unless the clean score is positive
@@ -31,6 +33,7 @@ from scipy import stats
 __all__ = [
     "SEVERITY_PARAM",
     "Severity",
+    "bootstrap_band",
     "first_reach",
     "mean_band",
     "mean_change",
@@ -80,6 +83,36 @@ def first_reach(scores: np.ndarray, threshold: float, window: int) -> int | None
     rolling = np.convolve(x, np.ones(window) / window, mode="valid")
     hit = np.flatnonzero(rolling >= threshold - 1e-9 * max(1.0, abs(threshold)))
     return int(hit[0] + window) if hit.size else None
+
+
+def bootstrap_band(
+    curves: np.ndarray, level: float = 0.95, reps: int = 1000, seed: int = 0
+) -> tuple[np.ndarray, ...]:
+    """Per-episode ``(mean, low, high, n)`` over the runs of a curve matrix: the mean of the runs
+    that reached the episode and the percentile-bootstrap ``level`` interval of that mean
+    (resampling runs; a fixed seed, so a report is reproducible). The interval stays inside the
+    runs' range (a t-band over 3 runs can reach impossible values, such as a negative distance);
+    NaN where fewer than 2 runs reached the episode.
+
+    >>> m, lo, hi, n = bootstrap_band(np.array([[1.0, 2.0], [3.0, np.nan]]))
+    >>> m.tolist(), n.tolist(), bool(1.0 <= lo[0] <= hi[0] <= 3.0), bool(np.isnan(lo[1]))
+    ([2.0, 2.0], [2, 1], True, True)
+    """
+    x = np.asarray(curves, dtype=float)
+    if x.ndim != 2:
+        raise ValueError(f"curves must be (num_runs, num_episodes), got shape {x.shape}")
+    n = np.sum(~np.isnan(x), axis=0)
+    import warnings
+
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN resamples: NaN, as wanted
+        mean = np.where(n > 0, np.nansum(x, axis=0) / np.maximum(n, 1), np.nan)
+        idx = np.random.default_rng(seed).integers(0, x.shape[0], size=(reps, x.shape[0]))
+        boot = np.nanmean(x[idx], axis=1)  # [reps, episodes]; NaN runs left out of a resample
+        alpha = (1.0 - level) / 2.0
+        lo, hi = np.nanquantile(boot, [alpha, 1.0 - alpha], axis=0)
+    ok = n >= 2
+    return mean, np.where(ok, lo, np.nan), np.where(ok, hi, np.nan), n
 
 
 def mean_band(curves: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, ...]:

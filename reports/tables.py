@@ -205,7 +205,7 @@ def robustness_table(section: Section, relative_to: str = "none") -> pd.DataFram
     under failure would give a ratio above 1), and ``change`` = score - clean score (0:
     unaffected), defined for any sign."""
     cols = [*_KEY, "policy", "failure", "runs", "pairs", "score", "clean_score", "relative",
-            "change"]  # fmt: skip
+            "change", "change_sd"]  # fmt: skip
     final = final_evals(section.evals)
     if final.empty:
         return pd.DataFrame(columns=cols)
@@ -217,6 +217,7 @@ def robustness_table(section: Section, relative_to: str = "none") -> pd.DataFram
         for policy in [p for p in POLICIES if p in set(g["policy"])]:
             for failure in [f for f in order if f in set(g["failure"])]:
                 pr = paired(g, policy, failure, relative_to)
+                per_run = (pr["score"] - pr["ref"]).groupby(pr["run_id"]).mean()
                 rows.append(
                     {
                         "task": task,
@@ -229,9 +230,31 @@ def robustness_table(section: Section, relative_to: str = "none") -> pd.DataFram
                         "clean_score": pr["ref"].mean(),
                         "relative": metrics.relative_score(pr["score"], pr["ref"]),
                         "change": metrics.mean_change(pr["score"], pr["ref"]),
+                        # the spread over runs of each run's mean change
+                        "change_sd": float(per_run.std()) if len(per_run) > 1 else float("nan"),
                     }
                 )
     return pd.DataFrame(rows, columns=cols)
+
+
+def robustness_runs(section: Section) -> pd.DataFrame:
+    """Each run's mean score per policy and failure at its final evaluation (the points of the
+    robustness figure): columns ``task, method, run_id, policy, failure, score``."""
+    cols = [*_KEY, "run_id", "policy", "failure", "score"]
+    final = final_evals(section.evals)
+    if final.empty:
+        return pd.DataFrame(columns=cols)
+    order = list(section.eval_failures()) or sorted(final["failure"].unique())
+    order += sorted(set(final["failure"]) - set(order))
+    out = final.groupby([*_KEY, "run_id", "policy", "failure"], sort=False)["score"].mean()
+    out = out.reset_index()
+    out["failure"] = pd.Categorical(out["failure"], categories=order, ordered=True)
+    out["policy"] = pd.Categorical(
+        out["policy"], categories=[p for p in POLICIES if p in set(out["policy"])], ordered=True
+    )
+    out = out.sort_values([*_KEY, "failure", "policy"], kind="stable")
+    out["failure"], out["policy"] = out["failure"].astype(str), out["policy"].astype(str)
+    return out[cols].reset_index(drop=True)
 
 
 def severity_table(section: Section, robustness: pd.DataFrame) -> pd.DataFrame:

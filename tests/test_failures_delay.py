@@ -99,3 +99,37 @@ def test_check_env_cartpole(steps):
 def test_bad_steps_are_errors(steps, error, match):
     with pytest.raises(error, match=match):
         Delay(CounterEnv(), steps=steps)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_per_dimension_delay_lags_only_its_dims(k):
+    """dims=["b"]: b lags exactly k steps, a and c are delivered as measured; the age is the
+    delayed dimension's."""
+    trace = rollout(Delay(CounterEnv(length=30), steps=k, dims=["b"]), seed=0)
+    t = np.arange(31)
+    lagged = np.maximum(t - k, 0)
+    np.testing.assert_array_equal(trace.obs[:, [0, 2]], trace.true_obs[:, [0, 2]])
+    np.testing.assert_array_equal(trace.obs[:, 1], trace.true_obs[lagged, 1])
+    assert [f["age"] for f in trace.failure] == list(t - lagged)
+
+
+def test_two_latencies_stack_and_label_errors_name_the_valid_labels():
+    env = Delay(Delay(CounterEnv(length=20), steps=3, dims=["c"]), steps=1, dims=["a"])
+    trace = rollout(env, seed=0)
+    t = np.arange(21)
+    np.testing.assert_array_equal(trace.obs[:, 0], trace.true_obs[np.maximum(t - 1, 0), 0])
+    np.testing.assert_array_equal(trace.obs[:, 1], trace.true_obs[:, 1])
+    np.testing.assert_array_equal(trace.obs[:, 2], trace.true_obs[np.maximum(t - 3, 0), 2])
+    with pytest.raises(ValueError, match="'a', 'b', 'c'|a, b, c"):
+        Delay(CounterEnv(), steps=1, dims=["z"])
+
+
+def test_per_dimension_delay_from_a_spec():
+    from protocols import failures
+
+    env = failures.make(tasks.make("cartpole-bullet"), {"mode": "delay", "steps": 2, "dims": ["x"]},
+                        task="cartpole-bullet")  # fmt: skip
+    obs0, _ = env.reset(seed=0)
+    obs1 = env.step(np.zeros(1, dtype=np.float32))[0]
+    x = tasks.get("cartpole-bullet").obs_labels.index("x")
+    assert obs1[x] == obs0[x] and not np.array_equal(np.delete(obs1, x), np.delete(obs0, x))

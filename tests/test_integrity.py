@@ -101,8 +101,8 @@ def test_a_run_computed_another_way_is_refused_not_resumed(tmp_path):
 
 # ---------------------------------------------------------------- interrupted work is kept
 def test_sigint_saves_each_running_run_and_a_rerun_resumes(tmp_path):
-    """Ctrl-C in a sweep: exit 130, one line saying what was saved, no traceback; the runs hold a
-    checkpoint and their training rows; the same command finishes them."""
+    """Ctrl-C in a sweep: exit 130, one line saying what was saved, no traceback; each run holds a
+    checkpoint at the episode its training rows end, from which it resumes."""
     toml = tmp_path / "p.toml"
     toml.write_text('name = "p"\ntasks = ["cartpole-bullet"]\nmethods = ["fffb", "actor-critic"]\n'
                     "seeds = 1\nepisodes = 400\ncheckpoint_every = 0\nmax_episode_steps = 30\n"
@@ -125,13 +125,19 @@ def test_sigint_saves_each_running_run_and_a_rerun_resumes(tmp_path):
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     lines = [ln for ln in stdout.splitlines() if ln.startswith("interrupted:")]
     assert len(lines) == 1 and "rerun the same command to resume" in lines[0], stdout
-    for spec_file in runs.glob("*/spec.json"):
-        run_dir = spec_file.parent
+    import torch
+
+    from protocols.runner import expand
+    from protocols.spec import load
+
+    for planned in expand(load(toml), tmp_path / "r"):
+        run_dir = planned.run_dir
         assert (run_dir / "checkpoint.pt").exists() and not store.is_done(run_dir)
-        assert len(pd.read_parquet(run_dir / store.EPISODES)) >= 1
-    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0, again.stdout + again.stderr
-    assert all(store.is_done(p.parent) for p in runs.glob("*/spec.json"))
+        saved = len(pd.read_parquet(run_dir / store.EPISODES))
+        assert saved >= 1
+        assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["episode"] == saved
+        result = train_run(planned.spec, run_dir, stop_after=saved + 1)  # resumes, one more
+        assert len(result.episodes) == saved + 1
 
 
 def test_protocols_and_single_runs_checkpoint_by_default():

@@ -20,7 +20,7 @@ import pytest
 
 import reports
 from protocols import store
-from reports import _rliable, claims, metrics, tables
+from reports import _rliable, claims, figures, metrics, tables
 from reports.data import load_section
 
 EPISODES = 20
@@ -247,7 +247,8 @@ def test_split_counts_and_membership(built):
     assert "mean of last 5 >= 900" in split.loc["fffb", "rule"]
     md = (out / "report.md").read_text()
     assert "figures/synthetic-cartpole-bullet-fffb-learning.png" in md
-    assert "Success (3) and Failure (2)" in md
+    assert "successful (3) and unsuccessful (2: missed the success rule)" in md
+    assert "Failure (" not in md
     assert (out / "figures/synthetic-cartpole-bullet-fffb-decomposition.png").exists()
     assert not (out / "figures/synthetic-cartpole-bullet-ac-decomposition.png").exists()
 
@@ -302,6 +303,32 @@ def test_robustness_and_severity(built):
     assert curve["value"].tolist() == [0, 1, 3, 7]
     assert curve["relative"].tolist() == pytest.approx([1, 1601 / 2001, 801 / 2001, 201 / 2001])
     assert "occlusion-x" not in set(sev["failure"])
+    per_run = tables.robustness_runs(section)
+    fffb_runs = per_run[(per_run["method"] == "fffb") & (per_run["policy"] == "composed")]
+    assert fffb_runs.groupby("failure")["run_id"].nunique().min() == 5  # one point per run
+    assert figures.robustness(per_run, "cartpole-bullet") is not None
+
+
+def test_robustness_figure_is_drawn_for_negative_scores_and_changes_keep_their_digits(built):
+    """A cost-like task (every score negative): the ratio is undefined, yet the figure has each
+    run's points and the table shows a 1e-3 change with three significant digits."""
+    from reports.build import _change
+
+    proto, _, _ = built
+    section = load_section(proto)
+    section.evals["score"] -= 3000.0
+    per_run = tables.robustness_runs(section)
+    assert (per_run["score"] < 0).all()
+    assert figures.robustness(per_run, "cartpole-bullet") is not None
+    assert _change(-0.00123, 0.0004) == "-0.00123 ± 0.0004 (change)"
+    assert tables.robustness_table(section)["change_sd"].notna().any()
+
+
+def test_bands_stay_inside_the_runs_and_few_runs_get_no_band():
+    curves = np.array([[0.0, 0.1, 0.2], [0.0, 0.0, 0.0], [0.05, 0.0, 3.0]])
+    _, lo, hi, n = metrics.bootstrap_band(curves)
+    assert (lo >= curves.min(0) - 1e-12).all() and (hi <= curves.max(0) + 1e-12).all()
+    assert np.array_equal(n, [3, 3, 3]) and figures.MIN_BAND_RUNS == 5
 
 
 def test_robustness_of_negative_scores_is_a_change_not_a_ratio(built):

@@ -391,7 +391,8 @@ def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
     out = fffb("status", str(tmp_path / "p"))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "1 runs: 0 done, 1 incomplete, 0 failed" in out.stdout
-    assert f"incomplete: {run_dir} ({line})" in out.stdout
+    row = next(ln for ln in out.stdout.splitlines() if ln.startswith("incomplete"))
+    assert row.split() == ["incomplete", "cartpole-bullet", "lstm", "2", "50/300", "100.0"]
 
 
 def test_progress_bar_of_a_resumed_run_counts_only_this_sessions_episodes():
@@ -401,7 +402,7 @@ def test_progress_bar_of_a_resumed_run_counts_only_this_sessions_episodes():
     from types import SimpleNamespace
 
     planned = SimpleNamespace(run_dir=Path("/r"), spec=SimpleNamespace(episodes=300), label="r")
-    prog = runner._Progress([planned], 0, enabled=True)
+    prog = runner._Progress([planned], 0, enabled=True, tty=True)
     try:
         prog.episode("/r", 200, 5.0, 0.5)
         assert "?ep/s" in str(prog.bars["/r"])  # no rate from one episode of unknown length
@@ -410,3 +411,25 @@ def test_progress_bar_of_a_resumed_run_counts_only_this_sessions_episodes():
         assert (bar["n"], bar["initial"], bar["total"]) == (202, 201, 300)
     finally:
         prog.close()
+
+
+def test_progress_off_a_terminal_is_plain_lines_with_the_sweep_eta():
+    """In a log file: no escape codes, one line per period and per finished run, with the
+    episodes still to train in this sweep (a resumed run's earlier ones left out) and an ETA."""
+    import io
+    from types import SimpleNamespace
+
+    runs = [SimpleNamespace(run_dir=Path(f"/r{i}"), spec=SimpleNamespace(episodes=100),
+                            label=f"r{i}") for i in range(2)]  # fmt: skip
+    stream = io.StringIO()
+    prog = runner._Progress(runs, 1, enabled=True, stream=stream, every_s=0.0, tty=False)
+    prog.episode("/r0", 0, 5.0, 0.5)
+    prog.episode("/r1", 40, 5.0, 0.5)  # resumed at episode 40
+    prog.finished("/r0")
+    prog.close()
+    text = stream.getvalue()
+    assert "\x1b" not in text and "\r" not in text
+    lines = text.strip().splitlines()
+    assert len(lines) == 3 and all("ETA" in ln for ln in lines)
+    assert "episodes 2/160 of this sweep" in lines[1]
+    assert lines[-1].split("] ")[1].startswith("runs 2/3 done")

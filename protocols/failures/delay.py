@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from protocols.failures._base import FailureWrapper, ObsArray, _is_int
+from protocols.failures._base import FailureWrapper, ObsArray, _is_int, env_labels, resolve_dims
 
 __all__ = ["Delay"]
 
@@ -46,8 +46,13 @@ class Delay(FailureWrapper, gym.utils.RecordConstructorArgs):
     that arrives after a newer one is dropped (it never replaces it). The reset reading is
     delivered at once, so the age of what the agent sees is never above k_max.
 
-    ``info["failure"]``: ``active`` when the delivered reading is older than the current one,
-    ``age`` = steps since it was measured.
+    ``dims`` (task labels or indices; default: every dimension): only those dimensions are
+    delayed, the others are delivered as measured, so sensors of different latencies compose:
+    a camera 3 steps late over joint encoders on time is ``Delay(env, 3, dims=["x", "y"])``, and
+    two delays of other dims stack as two layers.
+
+    ``info["failure"]``: ``active`` when the delivered (delayed) dimensions are older than the
+    current reading, ``age`` = steps since the oldest delivered dimension was measured.
 
     Example:
         >>> from protocols.failures.testing import CounterEnv
@@ -64,18 +69,31 @@ class Delay(FailureWrapper, gym.utils.RecordConstructorArgs):
         >>> _ = env.reset(seed=123)
         >>> [int(env.step(np.zeros(1))[0][0]) for _ in range(8)]
         [0, 1, 1, 2, 3, 3, 6, 6]
+
+        One dimension late (CounterEnv's dims are labelled a, b, c), the others on time:
+
+        >>> env = Delay(CounterEnv(), steps=2, dims=["b"])
+        >>> _ = env.reset(seed=123)
+        >>> [env.step(np.zeros(1))[0].tolist() for _ in range(3)]
+        [[1.0, 0.0, 100.0], [2.0, 0.0, 200.0], [3.0, 10.0, 300.0]]
     """
 
     mode = "delay"
 
-    def __init__(self, env: gym.Env, steps: int | tuple[int, int]):
+    def __init__(
+        self, env: gym.Env, steps: int | tuple[int, int], dims: list[str | int] | None = None
+    ):
         """Args:
         env: the env to wrap (1-D Box observations)
         steps: a fixed delay k >= 0, or a range (k_min, k_max) of integer delays
+        dims: the delayed dimensions, labels or indices (default: all)
         """
-        steps = self.normalize(steps=steps)["steps"]
-        gym.utils.RecordConstructorArgs.__init__(self, steps=steps)
+        params = self.normalize(steps=steps, dims=dims)
+        steps = params["steps"]
+        gym.utils.RecordConstructorArgs.__init__(self, **params)
         FailureWrapper.__init__(self, env)
+        params = self.check_against(params, env_labels(env), self._size)
+        self.dims = None if params["dims"] is None else np.asarray(params["dims"], dtype=np.intp)
         if isinstance(steps, list) and steps[0] == steps[1]:
             steps = steps[0]
         self.steps = steps
@@ -86,9 +104,32 @@ class Delay(FailureWrapper, gym.utils.RecordConstructorArgs):
         self._delivered: tuple[int, ObsArray, int] = (0, np.zeros(0), 0)
 
     @staticmethod
-    def normalize(*, steps: Any) -> dict[str, Any]:
+    def normalize(*, steps: Any, dims: Any = None) -> dict[str, Any]:
         """The parameters checked and JSON-ready (a range becomes a list)."""
-        return {"steps": _check_steps(steps)}
+        return {
+            "steps": _check_steps(steps),
+            "dims": None if dims is None else resolve_dims(dims, None, None),
+        }
+
+    @staticmethod
+    def check_against(
+        params: dict[str, Any], labels: tuple[str, ...] | None, size: int | None
+    ) -> dict[str, Any]:
+        """Resolve the labels of ``dims`` to indices."""
+        if params.get("dims") is None:
+            return params
+        return dict(params, dims=resolve_dims(params["dims"], labels, size))
+
+    def _deliver(self, obs: ObsArray, in_age: int) -> tuple[ObsArray, bool, int]:
+        """The delivered observation: the delayed reading in ``dims`` (all by default), the
+        current one elsewhere."""
+        s, o, a = self._delivered
+        t = self._t
+        if self.dims is None:
+            return np.array(o, copy=True), s < t, t - s + a
+        out = np.array(obs, copy=True)
+        out[self.dims] = o[self.dims]
+        return out, s < t, max(t - s + a, in_age)
 
     def begin(self, obs: ObsArray, true_obs: ObsArray, in_age: int) -> tuple[ObsArray, bool, int]:
         self._buffer.clear()
@@ -115,5 +156,4 @@ class Delay(FailureWrapper, gym.utils.RecordConstructorArgs):
         else:
             self._buffer.append((t, obs, in_age))
             self._delivered = self._buffer[0]
-        s, o, a = self._delivered
-        return np.array(o, copy=True), s < t, t - s + a
+        return self._deliver(obs, in_age)
