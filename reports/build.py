@@ -104,10 +104,14 @@ def _runs_status(w: _Writer, s: Section) -> None:
         Text(
             f"**{len(runs)} runs{planned}: {counts['done']} done, {counts['incomplete']} "
             f"incomplete, {counts['failed']} failed** ({diverged} of the done runs diverged). "
-            "Only done runs enter the tables and figures below."
+            "Only done runs enter the tables and figures below; the runs not done yet are "
+            "drawn as far as they have saved (every checkpoint, and where an interruption "
+            "stopped them)."
         ),
     )
     w.table(tables.status_table(s), "status")
+    w.figure(figures.unfinished(s), f"{s.name}-unfinished",
+             "score per training episode of each run not done yet, as saved so far.")  # fmt: skip
     for _, run in runs[runs["status"] != "done"].iterrows() if len(runs) else []:
         detail = f"{run['episodes_done']} of {run.get('episodes', '?')} episodes recorded"
         err = Path(run["path"]) / "error.json"

@@ -53,6 +53,9 @@ class Section:
     specs: dict[str, dict[str, Any]] = field(repr=False)
     #: notes for the reader (unknown tasks, missing files)
     notes: list[str] = field(default_factory=list)
+    #: training episodes saved so far by runs not done (at their last checkpoint), for the
+    #: report's progress figure only
+    unfinished: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)
 
     @property
     def done(self) -> pd.DataFrame:
@@ -171,7 +174,9 @@ def load_section(path: Path) -> Section:
     done_ids = set(runs.loc[runs["status"] == "done", "run_id"])
     episodes = results.episodes
     evals = results.evals
+    unfinished = pd.DataFrame()
     if not episodes.empty:
+        unfinished = episodes[~episodes["run_id"].isin(done_ids)].reset_index(drop=True)
         episodes = episodes[episodes["run_id"].isin(done_ids)].reset_index(drop=True)
     if not evals.empty:
         evals = evals[evals["run_id"].isin(done_ids)].reset_index(drop=True)
@@ -186,4 +191,5 @@ def load_section(path: Path) -> Section:
         rules=rules,
         specs=specs,
         notes=notes,
+        unfinished=unfinished,
     )

@@ -25,7 +25,15 @@ from matplotlib.figure import Figure
 from reports import metrics
 from reports.data import Section, curves
 
-__all__ = ["ablation", "decomposition", "learning", "robustness", "save", "severity"]
+__all__ = [
+    "ablation",
+    "decomposition",
+    "learning",
+    "robustness",
+    "save",
+    "severity",
+    "unfinished",
+]
 
 #: the success rule's two groups ("unsuccessful": missed the rule; in this suite a "failure" is a
 #: sensing failure)
@@ -139,6 +147,31 @@ def learning(section: Section, task: str, method: str) -> Figure | None:
     """Score and w per episode, successes and failures separately (Fig. 5)."""
     rule = section.rules.get(task)
     return _split_curves(section, task, method, ["score", "w"], rule.threshold if rule else None)
+
+
+@_styled
+def unfinished(section: Section) -> Figure | None:
+    """Score per episode of every run not done yet (as far as saved), one panel per task and
+    method: the progress of a sweep that is still running or was interrupted."""
+    eps = section.unfinished
+    if eps.empty:
+        return None
+    runs = section.runs.set_index("run_id")
+    keys = list(dict.fromkeys(zip(runs.loc[eps["run_id"], "task"],
+                                  runs.loc[eps["run_id"], "method"], strict=True)))  # fmt: skip
+    fig = _figure(len(keys))
+    for ax, (task, method) in zip(fig.axes, keys, strict=True):
+        ids = runs[(runs["task"] == task) & (runs["method"] == method)].index
+        for run_id, g in eps[eps["run_id"].isin(ids)].groupby("run_id"):
+            ax.plot(g["episode"] + 1, g["score"], lw=0.8,
+                    label=f"seed {runs.loc[run_id, 'seed']}")  # fmt: skip
+        _episode_axis(ax)
+        ax.set_ylabel(LABELS["score"])
+        ax.set_title(f"{task} / {method}", fontsize="medium", wrap=True)
+        if ax.get_legend_handles_labels()[0] and len(ids) <= MAX_THIN_LINES:
+            ax.legend(fontsize="small")
+    fig.suptitle("runs not done yet: training episodes saved so far", wrap=True)
+    return fig
 
 
 @_styled

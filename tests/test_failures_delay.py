@@ -120,7 +120,7 @@ def test_two_latencies_stack_and_label_errors_name_the_valid_labels():
     np.testing.assert_array_equal(trace.obs[:, 0], trace.true_obs[np.maximum(t - 1, 0), 0])
     np.testing.assert_array_equal(trace.obs[:, 1], trace.true_obs[:, 1])
     np.testing.assert_array_equal(trace.obs[:, 2], trace.true_obs[np.maximum(t - 3, 0), 2])
-    with pytest.raises(ValueError, match="'a', 'b', 'c'|a, b, c"):
+    with pytest.raises(ValueError, match=r"'a', 'b', 'c'|a, b, c"):
         Delay(CounterEnv(), steps=1, dims=["z"])
 
 

@@ -222,3 +222,19 @@ def test_every_method_is_built_the_same_way_for_a_task():
     with pytest.raises(ValueError, match="task=NAME"):
         methods.make("time-augmented", env.observation_space, env.action_space)
     env.close()
+
+
+def test_status_and_report_show_an_unfinished_run_as_far_as_it_saved(tmp_path):
+    """Training rows reach the disk at every checkpoint: an interrupted run's curve is in
+    ``fffb status`` and in the report's figure of runs not done yet."""
+    import reports
+
+    root = tmp_path / "p"
+    spec = RunSpec(method="fffb", seed=0, checkpoint_every=1, **{**SHORT, "episodes": 5})
+    train_run(spec, root / spec.run_id, stop_after=3)
+    out = fffb("status", str(root))
+    assert "3/5" in out.stdout and "incomplete" in out.stdout, out.stdout + out.stderr
+    report = reports.build(root, tmp_path / "report")
+    assert (tmp_path / "report" / "figures").exists()
+    md = Path(report.markdown).read_text()
+    assert "unfinished.png" in md and "each run not done yet" in md
