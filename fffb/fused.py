@@ -77,12 +77,28 @@ def _get(name: str, fn):
 
 def _seed_dim_dynamic(*tensors: torch.Tensor) -> None:
     for t in tensors:
-        torch._dynamo.decorators.mark_unbacked(t, 0)
+        torch._dynamo.maybe_mark_dynamic(t, 0)
+
+
+def _two_rows(fn, args: tuple, written: Sequence[int]) -> None:
+    """Call ``fn`` on a one-seed batch as on two identical seeds, and copy row 0 of the tensors
+    it writes (positions ``written``) back. The compiler specialises a batch of one (another
+    kernel, which rounds differently); two rows take the kernel every larger batch takes, so a
+    seed alone gets the numbers it gets in any group. Costs two copies of the state at N = 1."""
+    padded = [a.expand(2, *a.shape[1:]).clone() if isinstance(a, torch.Tensor) and a.dim() >= 1
+              and a.shape[0] == 1 else a for a in args]  # fmt: skip
+    fn(*padded)
+    for i in written:
+        args[i].copy_(padded[i][:1])
 
 
 @torch.no_grad()
 def gradient(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model: bool) -> None:
-    _seed_dim_dynamic(g, grad, e1, e2, c1, c2, model_weight, neg_coef)
+    args = (g, grad, e1, e2, c1, c2, model_weight, neg_coef)
+    if g.shape[0] == 1:
+        _two_rows(lambda *a: gradient(*a, trace_model), args, written=(1, 2, 3))
+        return
+    _seed_dim_dynamic(*args)
     _get("gradient", _gradient)(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model)
 
 
@@ -90,6 +106,15 @@ def gradient(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model: bool)
 def td_amsprop(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim, dof,
                numels: Sequence[int], beta1: float, beta2: float, amsgrad: float, bc2_sqrt,
                eps: float, step_size, use_max: bool) -> None:  # fmt: skip
+    if param.shape[0] == 1:
+        args = (param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, bc2_sqrt, step_size)
+
+        def step(p, gr, sq, mx, avg, wt, bc2, size):
+            td_amsprop(p, gr, sq, mx, avg, wt, dim, dof, numels, beta1, beta2, amsgrad, bc2, eps,
+                       size, use_max)  # fmt: skip
+
+        _two_rows(step, args, written=(0, 2, 3, 4, 5))
+        return
     _seed_dim_dynamic(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, bc2_sqrt, step_size)
     _get("td_amsprop", _td_amsprop)(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim,
                                     dof, tuple(numels), beta1, beta2, amsgrad, bc2_sqrt, eps,

@@ -24,21 +24,30 @@ import torch
 __all__ = ["log1p", "row_reduce", "scalar_pow", "sigmoid", "silu", "softplus"]
 
 
-class _Log1p(torch.autograd.Function):
+# The autograd Functions below use the classic (ctx-first) form: with a separate setup_context,
+# Function.apply binds its arguments through inspect.signature on every call (~0.2 ms here, and
+# a step makes thousands of calls).
+
+
+def _log1p_values(x: torch.Tensor) -> torch.Tensor:
     """ln(1 + x) by Goldberg's correction, ln(u) * x / (u - 1) with u = 1 + x rounded: accurate to a
-    few ulp for every x > -1 (x where u rounds to 1), from log and division only."""
+    few ulp for every x > -1 (x itself where u rounds to 1), from log and division only."""
+    u = 1.0 + x
+    d = u - 1.0
+    safe = torch.where(d == 0, 1.0, d)
+    out = torch.log(u) * (x / safe)
+    return torch.where(d == 0, x, torch.where(torch.isinf(u), u, out))
 
-    @staticmethod
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        u = 1.0 + x
-        d = u - 1.0
-        safe = torch.where(d == 0, 1.0, d)
-        out = torch.log(u) * (x / safe)
-        return torch.where(d == 0, x, torch.where(torch.isinf(u), u, out))
 
+def _sigmoid_values(x: torch.Tensor) -> torch.Tensor:
+    return 1.0 / (1.0 + torch.exp(-x))
+
+
+class _Log1p(torch.autograd.Function):
     @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        ctx.save_for_backward(inputs[0])
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return _log1p_values(x)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
@@ -55,12 +64,10 @@ class _Sigmoid(torch.autograd.Function):
     """1 / (1 + e^-x), and s (1 - s) for its derivative."""
 
     @staticmethod
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        return 1.0 / (1.0 + torch.exp(-x))
-
-    @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        ctx.save_for_backward(output)
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        s = _sigmoid_values(x)
+        ctx.save_for_backward(s)
+        return s
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
@@ -77,17 +84,14 @@ class _Softplus(torch.autograd.Function):
     """ln(1 + e^x), and x above 20 (``torch.nn.functional.softplus``'s threshold)."""
 
     @staticmethod
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        return torch.where(x > 20.0, x, _Log1p.forward(torch.exp(torch.clamp(x, max=20.0))))
-
-    @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        ctx.save_for_backward(inputs[0])
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return torch.where(x > 20.0, x, _log1p_values(torch.exp(torch.clamp(x, max=20.0))))
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         (x,) = ctx.saved_tensors
-        return torch.where(x > 20.0, grad, grad * _Sigmoid.forward(x))
+        return torch.where(x > 20.0, grad, grad * _sigmoid_values(x))
 
 
 def softplus(x: torch.Tensor) -> torch.Tensor:

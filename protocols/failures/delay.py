@@ -93,7 +93,8 @@ class Delay(FailureWrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, **params)
         FailureWrapper.__init__(self, env)
         params = self.check_against(params, env_labels(env), self._size)
-        self.dims = None if params["dims"] is None else np.asarray(params["dims"], dtype=np.intp)
+        dims = params.get("dims")
+        self.dims = None if dims is None else np.asarray(dims, dtype=np.intp)
         if isinstance(steps, list) and steps[0] == steps[1]:
             steps = steps[0]
         self.steps = steps
@@ -105,11 +106,12 @@ class Delay(FailureWrapper, gym.utils.RecordConstructorArgs):
 
     @staticmethod
     def normalize(*, steps: Any, dims: Any = None) -> dict[str, Any]:
-        """The parameters checked and JSON-ready (a range becomes a list)."""
-        return {
-            "steps": _check_steps(steps),
-            "dims": None if dims is None else resolve_dims(dims, None, None),
-        }
+        """The parameters checked and JSON-ready (a range becomes a list; ``dims`` only when
+        given, so a whole-reading delay keeps its spec ``{"mode": "delay", "steps": k}``)."""
+        params: dict[str, Any] = {"steps": _check_steps(steps)}
+        if dims is not None:
+            params["dims"] = resolve_dims(dims, None, None)
+        return params
 
     @staticmethod
     def check_against(
