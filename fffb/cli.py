@@ -284,6 +284,18 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from protocols import store
+
+    source = Path(args.dir)
+    if not source.is_dir():
+        raise UsageError(f"no such results directory: {source}")
+    _check_writable(Path(args.dest), "DEST")
+    copied = store.export_finished(source, Path(args.dest))
+    print(f"copied {len(copied)} finished runs of {source} to {args.dest} (no checkpoints)")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     import reports
 
@@ -402,6 +414,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="exit 1 when a claim is not reproduced or not evaluable",
     )
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "export", help="copy a store's finished runs (no checkpoints), e.g. to reference-results/"
+    )
+    p.add_argument("dir", help="a protocol's results directory")
+    p.add_argument("dest", help="where to copy them (e.g. reference-results/<protocol>)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("status", help="show done / incomplete / failed runs of a results dir")
     p.add_argument("dir")

@@ -35,6 +35,7 @@ __all__ = [
     "Results",
     "RunDirError",
     "atomic_write_bytes",
+    "export_finished",
     "is_done",
     "iter_runs",
     "load",
@@ -205,6 +206,30 @@ def provenance() -> dict[str, Any]:
         "platform": platform.platform(),
         "git_commit": _git_commit(),
     }
+
+
+def export_finished(source: Path, dest: Path) -> list[Path]:
+    """Copy the finished (``done``) runs of a protocol's store ``source`` to ``dest``, with their
+    ``spec.json``, ``episodes.parquet``, ``evals.parquet`` and ``done`` (no checkpoint, no
+    temporary file), and the store's ``protocol.json``: results to commit, from which reports
+    rebuild, and which a later sweep into ``dest`` skips as done. Returns the runs copied."""
+    import shutil
+
+    source, dest = Path(source), Path(dest)
+    copied = []
+    for run_dir in iter_runs(source):
+        if not is_done(run_dir):
+            continue
+        target = dest / run_dir.relative_to(source)
+        target.mkdir(parents=True, exist_ok=True)
+        for name in (SPEC, EPISODES, EVALS, DONE):
+            if (run_dir / name).exists():
+                shutil.copy2(run_dir / name, target / name)
+        copied.append(target)
+    if (source / "protocol.json").exists():
+        dest.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source / "protocol.json", dest / "protocol.json")
+    return copied
 
 
 def iter_runs(results_dir: Path) -> Iterator[Path]:

@@ -1,0 +1,30 @@
+"""The tables of docs/fidelity.md are what the commands beside them compute from the committed
+results under reference-results/ (so a quoted number cannot drift from its data)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "fidelity.md"
+
+
+def _block(text: str, name: str) -> str:
+    match = re.search(rf"<!-- table: {re.escape(name)} -->\n(.*?)<!-- end table -->", text, re.S)
+    assert match, f"docs/fidelity.md has no table block {name!r}"
+    return match.group(1).strip()
+
+
+def test_the_stage_1_table_is_rebuilt_from_the_committed_results():
+    import protocols.sensitivity  # noqa: F401  (registers the variants)
+    from reports import sensitivity
+
+    store = ROOT / "reference-results" / "sensitivity-early"
+    if not store.exists():
+        pytest.fail("reference-results/sensitivity-early is missing: docs/fidelity.md quotes it")
+    table = sensitivity.early_table(store)
+    assert len(table) >= 1 and (table["runs"] == 30).all()  # only whole variants are committed
+    assert _block(DOC.read_text(), "sensitivity-early") == sensitivity.markdown(table)
