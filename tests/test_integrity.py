@@ -238,3 +238,18 @@ def test_status_and_report_show_an_unfinished_run_as_far_as_it_saved(tmp_path):
     assert (tmp_path / "report" / "figures").exists()
     md = Path(report.markdown).read_text()
     assert "unfinished.png" in md and "each run not done yet" in md
+
+
+def test_export_copies_finished_runs_without_checkpoints(tmp_path):
+    root = tmp_path / "p"
+    done = RunSpec(method="fffb", seed=0, **SHORT)
+    part = RunSpec(method="fffb", seed=1, checkpoint_every=1, **{**SHORT, "episodes": 4})
+    train_run(done, root / done.run_id)
+    train_run(part, root / part.run_id, stop_after=2)
+    store.write_json(root / "protocol.json", {"name": "p"})
+    out = fffb("export", str(root), str(tmp_path / "ref"))
+    assert out.returncode == 0 and "copied 1 finished runs" in out.stdout, out.stderr
+    copied = sorted(p.name for p in (tmp_path / "ref" / done.run_id).iterdir())
+    assert copied == ["done", "episodes.parquet", "spec.json"]
+    assert not (tmp_path / "ref" / part.run_id).exists()
+    assert (tmp_path / "ref" / "protocol.json").exists()
