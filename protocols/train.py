@@ -252,6 +252,13 @@ def resume_point(out: Path, spec: RunSpec) -> Path | None:
     if recorded is None:
         return None
     check_config(out, spec, recorded)
+    if "computation" not in recorded:
+        raise StaleRunError(
+            f"{out} ({spec.task} {spec.method} seed {spec.seed}) holds a checkpoint of a run whose "
+            "spec.json does not record how it was computed (written before batch-invariant "
+            "numerics): resumed, its episodes would mix two computations. Delete the run "
+            "directory to train it afresh, or write to a new store (--out)."
+        )
     return checkpoint
 
 

@@ -253,3 +253,15 @@ def test_export_copies_finished_runs_without_checkpoints(tmp_path):
     assert copied == ["done", "episodes.parquet", "spec.json"]
     assert not (tmp_path / "ref" / part.run_id).exists()
     assert (tmp_path / "ref" / "protocol.json").exists()
+
+
+def test_a_checkpoint_without_a_computation_record_is_not_resumed(tmp_path):
+    run = tmp_path / "run"
+    spec = RunSpec(method="fffb", seed=0, checkpoint_every=1, **{**SHORT, "episodes": 3})
+    train_run(spec, run, stop_after=1)
+    recorded = json.loads((run / store.SPEC).read_text())
+    del recorded["computation"]
+    store.write_json(run / store.SPEC, recorded)
+    out = fffb("train", "--task", "cartpole-bullet", "--episodes", "3", "--max-episode-steps",
+               "15", "--out", str(run))  # fmt: skip
+    assert out.returncode == 2 and "does not record how it was computed" in out.stderr, out.stderr
