@@ -40,6 +40,7 @@ __all__ = [
     "names",
     "register",
     "register_variant",
+    "task_defaults",
 ]
 
 Factory = Callable[..., Agent]
@@ -224,6 +225,20 @@ def resolved_config(name: str, overrides: Mapping[str, Any]) -> dict[str, Any] |
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
+def task_defaults(
+    name: str, task: str, overrides: Mapping[str, Any], max_episode_steps: int | None = None
+) -> dict[str, Any]:
+    """``overrides`` plus what method ``name`` takes from its task and was not given: the
+    episode limit of a method with a ``max_episode_steps`` field (``max_episode_steps``, else
+    the task's)."""
+    out = dict(overrides)
+    if "max_episode_steps" in (_spec(name).config_fields or ()):
+        import tasks
+
+        out.setdefault("max_episode_steps", max_episode_steps or tasks.get(task).max_episode_steps)
+    return out
+
+
 def make(
     name: str,
     observation_space: Any,
@@ -240,10 +255,8 @@ def make(
     given in ``overrides``; so every method is built the same way for a task:
     ``make(name, env.observation_space, env.action_space, seed, task="cartpole-bullet")``."""
     spec = _spec(name)
-    if task is not None and "max_episode_steps" in (spec.config_fields or ()):
-        import tasks
-
-        overrides.setdefault("max_episode_steps", tasks.get(task).max_episode_steps)
+    if task is not None:
+        overrides = task_defaults(name, task, overrides)
     _check_fields(spec, overrides)
     if not hasattr(action_space, "low") or not hasattr(action_space, "high"):
         raise ValueError(f"method {name!r} needs a Box action space, got {action_space!r}")

@@ -249,7 +249,7 @@ class _Progress:
         # report, so rate and ETA count only this session's work
         self.episodes_total = sum(p.spec.episodes for p in todo)
         self.episodes_done = 0
-        self.last: dict[str, int] = {}  # run -> episodes trained, as last reported
+        self.seen: set[str] = set()  # runs that reported an episode in this sweep
         self.start = self.last_line = time.monotonic()
         self.every_s = every_s
         self.overall = tqdm(
@@ -263,19 +263,18 @@ class _Progress:
         self.bars: dict[str, Any] = {}
 
     def episode(self, run_dir: str, episode: int, score: float, w: float | None) -> None:
-        first = run_dir not in self.last
-        if first:  # a resumed run: its episodes before this session are not this sweep's work
+        if run_dir not in self.seen:  # a resumed run's earlier episodes are not this sweep's
+            self.seen.add(run_dir)
             self.episodes_total -= episode
             self.overall.total = self.episodes_total
-        self.last[run_dir] = episode + 1
         self.episodes_done += 1
         self.overall.update(1)
         if self.tty:
-            self._bar(run_dir, episode, score, w, first)
+            self._bar(run_dir, episode, score, w)
         elif self.enabled and time.monotonic() - self.last_line >= self.every_s:
             self._line()
 
-    def _bar(self, run_dir: str, episode: int, score: float, w: float | None, first: bool) -> None:
+    def _bar(self, run_dir: str, episode: int, score: float, w: float | None) -> None:
         bar = self.bars.get(run_dir)
         if bar is None:
             planned = self.by_dir[run_dir]
@@ -305,7 +304,7 @@ class _Progress:
         rate = self.episodes_done / max(now - self.start, 1e-9)
         left = max(self.episodes_total - self.episodes_done, 0)
         eta = _duration(left / rate) if rate > 0 else "?"
-        running = sum(1 for r in self.last if r in self.by_dir)
+        running = len(self.seen & self.by_dir.keys())
         print(
             f"[{time.strftime('%H:%M:%S')}] runs {self.runs_done}/{self.runs_total} done, "
             f"{running} running; episodes {self.episodes_done}/{self.episodes_total} of this "
@@ -571,17 +570,11 @@ def status_rows(results_dir: Path) -> list[dict[str, Any]]:
     """One row per run below ``results_dir``, from its store files only: status, task, method,
     seed, episodes saved of the run's total, and the mean score of the last ones saved (the
     task's success window: the final score of a finished run)."""
-    import json
-
-    import pandas as pd
-
     import tasks
 
     rows = []
     for run_dir in store.iter_runs(results_dir):
-        run = json.loads((run_dir / store.SPEC).read_text()).get("run", {})
-        file = run_dir / store.EPISODES
-        scores = pd.read_parquet(file, columns=["score"])["score"] if file.exists() else None
+        run, scores = _saved(run_dir)
         try:
             window = tasks.get(run.get("task")).success.window
         except KeyError:
@@ -597,20 +590,25 @@ def status_rows(results_dir: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def progress_line(run_dir: Path) -> str:
-    """One line on how far a run has come, from its store files only: task, method, seed and the
-    training episodes saved (written at every checkpoint, so a running run is up to
-    ``checkpoint_every`` episodes ahead of it), with the mean score of the last ones saved."""
+def _saved(run_dir: Path) -> tuple[dict[str, Any], Any]:
+    """A run's spec (``spec.json``'s ``run``) and its saved training scores (None: no file)."""
     import json
 
     import pandas as pd
 
     run = json.loads((Path(run_dir) / store.SPEC).read_text()).get("run", {})
-    text = f"{run.get('task')} {run.get('method')} seed {run.get('seed')}: "
     file = Path(run_dir) / store.EPISODES
-    if not file.exists():
+    return run, pd.read_parquet(file, columns=["score"])["score"] if file.exists() else None
+
+
+def progress_line(run_dir: Path) -> str:
+    """One line on how far a run has come, from its store files only: task, method, seed and the
+    training episodes saved (written at every checkpoint, so a running run is up to
+    ``checkpoint_every`` episodes ahead of it), with the mean score of the last ones saved."""
+    run, scores = _saved(run_dir)
+    text = f"{run.get('task')} {run.get('method')} seed {run.get('seed')}: "
+    if scores is None:
         return text + f"0/{run.get('episodes')} episodes saved"
-    scores = pd.read_parquet(file, columns=["score"])["score"]
     window = scores.tail(30)
     return (
         text + f"{len(scores)}/{run.get('episodes')} episodes saved, "

@@ -153,11 +153,7 @@ def method_overrides(spec: RunSpec) -> dict[str, Any]:
     ``max_episode_steps`` config field (e.g. ``time-augmented``'s T_max) and was not given one:
     ``spec.max_episode_steps``, else the task's limit. Not part of the run's identity: it
     follows from the task and the spec."""
-    overrides = dict(spec.overrides)
-    if "max_episode_steps" in (methods.config_fields(spec.method) or ()):
-        limit = spec.max_episode_steps or tasks.get(spec.task).max_episode_steps
-        overrides.setdefault("max_episode_steps", limit)
-    return overrides
+    return methods.task_defaults(spec.method, spec.task, spec.overrides, spec.max_episode_steps)
 
 
 def run_config(spec: RunSpec) -> dict[str, Any] | None:
