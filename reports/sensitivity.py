@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from protocols import store
+from reports import metrics
 
 __all__ = ["WINDOW", "early_table", "main", "wilson"]
 
@@ -43,10 +44,10 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _boot_mean(x: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float]:
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, len(x), size=(reps, len(x)))].mean(1)
-    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+def _boot_mean(x: np.ndarray) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of the mean of ``x`` over runs (2000 resamples)."""
+    _, lo, hi, _ = metrics.bootstrap_band(np.asarray(x, dtype=float)[:, None], reps=2000)
+    return float(lo[0]), float(hi[0])
 
 
 def early_table(results_dir: Path) -> pd.DataFrame:
