@@ -64,11 +64,14 @@ class Agent(abc.ABC):
     during training. ``act(obs, mode, deterministic)`` returns an env-space action (an array of
     the action space's shape within its bounds); ``deterministic=True`` uses the location of the
     distribution. ``observe`` performs one online update from one transition and returns flat float
-    metrics. ``state_dict``/``load_state_dict`` checkpoint everything needed to continue
-    identically (networks, optimiser, traces, recurrent state, random generators).
+    metrics; a metric named in ``sampled_metrics`` is measured on some steps only and NaN on the
+    others (the trainers average the steps it was measured on). ``state_dict``/``load_state_dict``
+    checkpoint everything needed to continue identically (networks, optimiser, traces, recurrent
+    state, random generators).
     """
 
     modes: ClassVar[tuple[str, ...]] = ("composed",)
+    sampled_metrics: ClassVar[frozenset[str]] = frozenset()
 
     @abc.abstractmethod
     def reset(self, seed: int | None = None) -> None:

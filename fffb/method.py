@@ -52,6 +52,29 @@ METRICS = (
     "loss_traj", "loss_all", "nll_obs", "kl_z", "reg_a", "log_pi", "trace_decay", "divergence",
 )  # fmt: skip
 
+#: Diagnostics of every step (cheap): ``coef_pos`` 1 where c(delta) > 0 (its episode mean is the
+#: fraction of steps that pull ln pi up); the mean scale and degrees of freedom of each head.
+DIAGNOSTICS = ("coef_pos", "scale_fb", "scale_ff", "dof_fb", "dof_ff")
+
+#: Diagnostics measured on some steps only, NaN on the others (the trainers average the measured
+#: ones): ``value_bias`` on each episode's last step, the mean over the episode of V(s_t) - G_t
+#: (G_t the discounted return-to-go of the scaled rewards, bootstrapped with V_target at a
+#: truncation); the gradient norms every ``DIAGNOSE_EVERY``-th step of a seed, each term of eq. 32
+#: with its weight, before any trace: ``g_pg_*`` |c(delta)| |grad ln pi|, ``g_reg_*`` (c + tau)
+#: |grad beta_a w^2 H(FB||FF)|, ``g_eta_*`` (c + tau) |grad L_model - the regularizer's part| (the
+#: eta path, eq. 29), on the FB (``_fb``) and FF (``_ff``) head's parameters; ``g_model`` (c + tau)
+#: |grad L_model| on the model's (encoder, prior, dynamics, decoder); ``g_step_*`` the
+#: policy-gradient part of the update actually applied, |c(delta)| |e2| with traces (the trace's
+#: share on that head), = ``g_pg_*`` without.
+SAMPLED = (
+    "value_bias", "g_pg_fb", "g_pg_ff", "g_reg_fb", "g_reg_ff", "g_eta_fb", "g_eta_ff", "g_model",
+    "g_step_fb", "g_step_ff",
+)  # fmt: skip
+
+#: a seed's gradient norms are measured on its updates 0, k, 2k, ... (three extra partial backward
+#: passes each time; at k = 10 they cost ~10% of a 10-seed fused step on a 2-core Xeon, so 20)
+DIAGNOSE_EVERY = 20
+
 
 class ValueNet(nn.Module):
     """V(s): MLP -> scalar."""
@@ -196,6 +219,7 @@ class BatchedFFFB:
     """
 
     modes = ("composed", "fb", "ff")
+    sampled_metrics = frozenset(SAMPLED)
 
     def __init__(
         self,
@@ -276,6 +300,16 @@ class BatchedFFFB:
                      "branch": torch.zeros(n, dtype=torch.int64)}  # fmt: skip
         self.has_last = torch.zeros(n, dtype=torch.bool)
         self.episodes_done = torch.zeros(n, dtype=torch.int64)  # training episodes ended
+        # diagnostics only (nothing learnt reads them): each seed's updates so far, and its
+        # episode's step count and running sums for ``value_bias``
+        self.steps_done = torch.zeros(n, dtype=torch.int64)
+        self.diag = {"t": torch.zeros(n, dtype=torch.int64),
+                     "sum_v": torch.zeros(n, dtype=torch.float64),
+                     "sum_g": torch.zeros(n, dtype=torch.float64)}  # fmt: skip
+        self._groups = {g: [k for k in self.param_names if k.split(".")[0] in parts]
+                        for g, parts in _GROUPS.items()}  # fmt: skip
+        self._ranges = {g: _span(self.layout, self.param_names, names)
+                        for g, names in self._groups.items()}  # fmt: skip
         # outputs at the next state before the last update, for the trace divergence
         self.base = {"s": torch.zeros(n, 1, o), "v": torch.zeros(n, 1),
                      **{f"{p}_{k}": torch.ones(n, 1, a) for p in ("fb", "ff")
@@ -323,7 +357,8 @@ class BatchedFFFB:
         """Every per-seed state tensor (leading dimension N), by name; live references."""
         out = {"flat": self.flat, "flat_target": self.flat_target, "hs": self.hs, "ha": self.ha,
                "has_last": self.has_last, "has_base": self.has_base,
-               "episodes_done": self.episodes_done}  # fmt: skip
+               "episodes_done": self.episodes_done, "steps_done": self.steps_done}  # fmt: skip
+        out.update({f"diag.{k}": v for k, v in self.diag.items()})
         out.update({f"esn.{k}": v for k, v in self.esn_buffers.items()})
         out.update({f"last.{k}": v for k, v in self.last.items()})
         out.update({f"base.{k}": v for k, v in self.base.items()})
@@ -348,6 +383,8 @@ class BatchedFFFB:
         self.hs[idx] = 0.0
         self.ha[idx] = 0.0
         self.traces.reset(idx)
+        for v in self.diag.values():
+            v[idx] = 0
         self.has_last[idx] = False
         self.has_base[idx] = False
 
@@ -520,6 +557,14 @@ class BatchedFFFB:
         loss_value = value_loss_fn(coef, v, delta, cfg.value_loss)
         loss_all = loss_traj + loss_value + tau * loss_model
 
+        due = self.steps_done % DIAGNOSE_EVERY == 0
+        if mask is not None:
+            due &= mask
+        term_grads = None
+        if bool(due.any()):
+            reg_term = beta_a * w_used.square() * reg_a if beta_a else None
+            term_grads = self._term_gradients(log_pi, reg_term, loss_model)
+
         # adaptive eligibility traces: how far did the last update move the outputs at s?
         div = torch.zeros(n, 1)
         if cfg.traces:
@@ -538,6 +583,8 @@ class BatchedFFFB:
                             + 0.5 * (v.detach() - base["v"]).square())  # fmt: skip
                 div = torch.where(same[:, None], full, 0.0)
         decay = self._apply_gradient(v, log_pi, loss_model, loss_all, delta, coef, tau64, div)
+        diagnostics = self._diagnostics(fb, ff, coef, tau64, reward, v, v_next, terminated,
+                                        truncated, due, term_grads)  # fmt: skip
 
         self.optimizer.step()  # td-AmsProp
         self.target.update()  # t-soft update of V_target
@@ -555,7 +602,70 @@ class BatchedFFFB:
             w, d, h_fb, h_ff, delta, coef, tau, v, loss_value, loss_model, loss_traj, loss_all,
             nll_obs, kl_z, reg_a, log_pi, decay.float(), div,
         )], dim=1).double().numpy()  # fmt: skip
-        return {name: out[:, j] for j, name in enumerate(METRICS)}
+        return {**{name: out[:, j] for j, name in enumerate(METRICS)}, **diagnostics}
+
+    def _term_gradients(self, log_pi, reg_term, loss_model) -> dict[str, list]:
+        """Per-parameter gradients (each row its seed's) of ln pi and of the regularizer term on
+        the heads, and of L_model on the heads and the model; the graph is kept for the update."""
+        heads = [self.params[k] for k in self._groups["fb"] + self._groups["ff"]]
+        model = [self.params[k] for k in self._groups["model"]]
+
+        def grad(y, xs):
+            return list(torch.autograd.grad(y.sum(), xs, retain_graph=True, allow_unused=True))
+
+        out = {"pg": grad(log_pi, heads), "model": grad(loss_model, heads + model)}
+        out["reg"] = grad(reg_term, heads) if reg_term is not None else [None] * len(heads)
+        return out
+
+    def _diagnostics(self, fb, ff, coef, tau, reward, v, v_next, terminated, truncated, due,
+                     term_grads) -> dict[str, np.ndarray]:  # fmt: skip
+        """:data:`DIAGNOSTICS` and :data:`SAMPLED` of this step, float64 [N] each (NaN where a
+        sampled one is not measured); advances the diagnostics' counters."""
+        cfg, n = self.cfg, self.n
+        mean = lambda x: invariant.row_reduce(lambda t: t.double().flatten(1).mean(1), x)  # noqa: E731
+        c = coef[:, 0].double()
+        out = {"coef_pos": (c > 0).double(), "scale_fb": mean(fb.scale), "scale_ff": mean(ff.scale),
+               "dof_fb": mean(fb.df), "dof_ff": mean(ff.df)}  # fmt: skip
+
+        # value_bias: sum_t G_t = sum_k r_k (1 - gamma^(k+1)) / (1 - gamma) (+ the bootstrap)
+        gamma, dg = cfg.gamma, self.diag
+        r = cfg.reward_multiplier * reward[:, 0]
+        dg["sum_v"] += v.detach()[:, 0].double()
+        dg["sum_g"] += r * (1.0 - invariant.scalar_pow(gamma, dg["t"] + 1)) / (1.0 - gamma)
+        dg["t"] += 1
+        steps = dg["t"].double()
+        boot = v_next.detach()[:, 0].double() * gamma * (
+            1.0 - invariant.scalar_pow(gamma, dg["t"])) / (1.0 - gamma)  # fmt: skip
+        boot = torch.where(terminated, 0.0, boot)
+        ended = terminated | torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
+        nan = torch.full((n,), math.nan, dtype=torch.float64)
+        out["value_bias"] = torch.where(ended, (dg["sum_v"] - dg["sum_g"] - boot) / steps, nan)
+
+        for k in SAMPLED[1:]:
+            out[k] = nan
+        if term_grads is not None:
+            nf = len(self._groups["fb"])
+            nh = nf + len(self._groups["ff"])
+            pg, reg, lm = term_grads["pg"], term_grads["reg"], term_grads["model"]
+            eta = [m if r_ is None else (r_ if m is None else m - r_)
+                   for m, r_ in zip(lm[:nh], reg, strict=True)]  # fmt: skip
+            c_abs, w_model = c.abs(), c + tau
+            norms = {"g_model": w_model * _norm(lm[nh:], n)}
+            for term, grads, weight in (("pg", pg, c_abs), ("reg", reg, w_model),
+                                        ("eta", eta, w_model)):  # fmt: skip
+                norms[f"g_{term}_fb"] = weight * _norm(grads[:nf], n)
+                norms[f"g_{term}_ff"] = weight * _norm(grads[nf:], n)
+            if cfg.traces:
+                e2 = self.traces.e2
+                for g in ("fb", "ff"):
+                    lo, hi = self._ranges[g]
+                    norms[f"g_step_{g}"] = c_abs * _norm([e2[:, lo:hi]], n)
+            else:
+                norms["g_step_fb"], norms["g_step_ff"] = norms["g_pg_fb"], norms["g_pg_ff"]
+            for k, val in norms.items():
+                out[k] = torch.where(due, val, nan)
+        self.steps_done += 1
+        return {k: val.detach().numpy() for k, val in out.items()}
 
     def _apply_gradient(self, v, log_pi, loss_model, loss_all, delta, coef, tau, div):
         """Write the step's gradient into the flat gradient buffer [N, P]; return the trace
@@ -682,6 +792,9 @@ class BatchedFFFB:
     def _load_row(self, i: int, state: dict[str, Any], j: int) -> None:
         tensors = state["tensors"]
         for k, v in self._state_tensors().items():
+            if k not in tensors and (k == "steps_done" or k.startswith("diag.")):
+                v[i] = 0  # a state saved without the diagnostics' counters
+                continue
             # detached: a state saved with requires_grad (the checkpoints of the code before
             # a9fa63d hold the traces' divergence so) would make the row assignment a graph node
             # and every later step's update of that tensor a link of an endless chain
@@ -707,12 +820,38 @@ class BatchedFFFB:
         self.base = {k: v[idx] for k, v in self.base.items()}
         self.has_last, self.has_base = self.has_last[idx], self.has_base[idx]
         self.episodes_done = self.episodes_done[idx]
+        self.steps_done = self.steps_done[idx]
+        self.diag = {k: v[idx] for k, v in self.diag.items()}
         for obj in (self.optimizer, self.target, self.traces, self.temperature):
             for k in obj.STATE:
                 setattr(obj, k, getattr(obj, k)[idx].contiguous())
         self.optimizer.param, self.optimizer.grad = self.flat, self.grad
         self.target.source, self.target.target = self.flat[:, : self.n_value], self.flat_target
         self._bind()
+
+
+#: the parameter groups of the diagnostics, by the networks they hold
+_GROUPS = {"fb": ("fb",), "ff": ("ff",), "model": ("encoder", "prior", "dynamics", "decoder")}
+
+
+def _span(layout, names, group) -> tuple[int, int]:
+    """The columns [lo, hi) of the flat buffer that hold the (contiguous) tensors ``group``."""
+    idx = [names.index(k) for k in group]
+    if idx != list(range(idx[0], idx[-1] + 1)):
+        raise ValueError(f"parameters {group} are not contiguous in the flat buffer")
+    return layout.offsets[idx[0]], layout.offsets[idx[-1]] + layout.numels[idx[-1]]
+
+
+def _norm(tensors, n: int) -> torch.Tensor:
+    """The L2 norm per row (seed) over a list of [N, ...] tensors (None: zero), float64 [N];
+    batch-invariant (:func:`fffb.invariant.row_reduce`)."""
+    total = torch.zeros(n, dtype=torch.float64)
+    for t in tensors:
+        if t is None:
+            continue
+        sq = invariant.row_reduce(lambda x: x.double().flatten(1).square().sum(1), t)
+        total = total + sq
+    return total.sqrt()
 
 
 def _col(d, i: int):
@@ -780,6 +919,7 @@ class FFFBAgent(Agent):
     """
 
     modes = ("composed", "fb", "ff")
+    sampled_metrics = frozenset(SAMPLED)
 
     def __init__(
         self,

@@ -18,7 +18,6 @@ the identical result.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -34,6 +33,7 @@ from protocols.train import (
     CHECKPOINT,
     RunResult,
     RunSpec,
+    StepMeans,
     _eval_due,
     _save_checkpoint,
     _write_frames,
@@ -82,8 +82,9 @@ def _next_stop(spec: RunSpec, episode: int, stop_after: int | None) -> int:
 class _Episode:
     """The running sums of one training episode of one run."""
 
-    def __init__(self) -> None:
-        self.score, self.steps, self.sums, self.diverged = 0.0, 0, {}, False
+    def __init__(self, sampled: frozenset[str]) -> None:
+        self.score, self.steps, self.diverged = 0.0, 0, False
+        self.means = StepMeans(sampled)
         self.start = time.perf_counter()
 
 
@@ -209,7 +210,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
         batch.reset(pos)
         o, _ = envs[i].reset(seed=episode_seed(specs[i].seed, episode[i]))
         obs[pos] = o
-        eps[pos] = _Episode()
+        eps[pos] = _Episode(batch.sampled_metrics)
 
     obs = [None] * len(members)  # type: ignore[list-item]
     eps = [None] * len(members)  # type: ignore[list-item]
@@ -229,10 +230,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
             ep = eps[pos]
             ep.score += float(rewards[pos])
             ep.steps += 1
-            values = {k: float(v[pos]) for k, v in metrics.items()}
-            for k, v in values.items():
-                ep.sums[k] = ep.sums.get(k, 0.0) + v
-            if not all(math.isfinite(v) for v in values.values()):
+            if not ep.means.add({k: float(v[pos]) for k, v in metrics.items()}):
                 ep.diverged = True
             obs[pos] = next_obs[pos]
             if ep.diverged or terms[pos] or truncs[pos]:
@@ -245,7 +243,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
             i, ep = members[pos], eps[pos]
             div = ep.diverged or not bool(finite[pos])
             row = {"episode": episode[i], "steps": ep.steps, "score": ep.score,
-                   **{k: v / ep.steps for k, v in ep.sums.items()},
+                   **ep.means.means(),
                    "wall_s": time.perf_counter() - ep.start, "diverged": div}  # fmt: skip
             rows[i].append(row)
             if progress is not None:

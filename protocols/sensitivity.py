@@ -19,6 +19,8 @@ The variants, and the lead of the fidelity study (``docs/fidelity.md``) each one
   tau 0.5 is close to no target network.
 - ``fffb-tau-0.1``: optimality temperature tau 0.1: the exponential of eq. 24 no longer inert
   (with (1 - gamma)-scaled rewards, tau 1 makes c(delta) ~ delta).
+- ``fffb-traces-off-tau-0.1``: both (stage 2's combination of the two leads that stage 1 left
+  standing: the trace and the temperature).
 """
 
 from __future__ import annotations
@@ -44,6 +46,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
         {"target_tau": 0.01, "target_nu": math.inf},
     ),
     "fffb-tau-0.1": ("study: optimality temperature tau = 0.1", {"tau": 0.1}),
+    "fffb-traces-off-tau-0.1": (
+        "study: no eligibility traces and tau = 0.1",
+        {"traces": False, "tau": 0.1},
+    ),
 }
 
 for _name, (_description, _fields) in VARIANTS.items():

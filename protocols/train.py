@@ -299,7 +299,7 @@ def run_episode(
     agent.reset()
     obs, _ = env.reset(seed=seed)
     score, steps, active, diverged = 0.0, 0, 0, False
-    sums: dict[str, float] = {}
+    means = StepMeans(getattr(agent, "sampled_metrics", frozenset()))
     done = False
     while not done:
         action = agent.act(obs, mode=mode, deterministic=deterministic)
@@ -309,15 +309,40 @@ def run_episode(
         active += bool(info.get("failure", {}).get("active", False))
         if learn:
             metrics = agent.observe(obs, action, float(reward), next_obs, terminated, truncated)
-            for k, v in metrics.items():
-                sums[k] = sums.get(k, 0.0) + v
-            if not all(math.isfinite(v) for v in metrics.values()):
+            if not means.add(metrics):
                 diverged = True
                 break
         obs = next_obs
         done = terminated or truncated
-    means = {k: v / steps for k, v in sums.items()}
-    return Episode(score, steps, means, diverged, active / steps)
+    return Episode(score, steps, means.means(), diverged, active / steps)
+
+
+class StepMeans:
+    """The running means over an episode of an agent's step metrics. A metric named in
+    ``sampled`` (``Agent.sampled_metrics``) is NaN on the steps it is not measured: its mean is
+    over the measured steps (NaN if none), and a NaN there is no divergence."""
+
+    def __init__(self, sampled: frozenset[str] = frozenset()) -> None:
+        self.sampled = sampled
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, values: Mapping[str, float]) -> bool:
+        """Fold in one step's metrics; False if one of them is not finite (a divergence)."""
+        finite = True
+        for k, v in values.items():
+            if k not in self.sums:
+                self.sums[k], self.counts[k] = 0.0, 0
+            if k in self.sampled and math.isnan(v):
+                continue
+            self.sums[k] += v
+            self.counts[k] += 1
+            finite = finite and math.isfinite(v)
+        return finite
+
+    def means(self) -> dict[str, float]:
+        return {k: s / self.counts[k] if self.counts[k] else math.nan
+                for k, s in self.sums.items()}  # fmt: skip
 
 
 def evaluate(

@@ -21,7 +21,7 @@ import torch
 from tmomentum.optimizers import TLaProp
 
 from fffb import FFFBAgent, FFFBConfig
-from fffb.method import BatchedFFFB
+from fffb.method import DIAGNOSTICS, METRICS, SAMPLED, BatchedFFFB
 from fffb.optim import BatchedTDAmsProp, SegmentLayout
 
 DATA = Path(__file__).parent / "data"
@@ -68,7 +68,9 @@ def max_rel_error(ref, seeds, actions, metrics):
     for i, s in enumerate(seeds):
         steps = actions.shape[0]
         pairs = [(actions[:, i], ref[f"s{s}_action"][:steps])]
-        pairs += [(v[:, i], ref[f"s{s}_metric_{k}"][:steps]) for k, v in metrics.items()]
+        pairs += [
+            (v[:, i], ref[f"s{s}_metric_{k}"][:steps]) for k, v in metrics.items() if k in METRICS
+        ]  # the diagnostics postdate the reference
         for got, want in pairs:
             err = np.abs(got - want) / np.maximum(np.abs(want), 1e-6)
             worst = max(worst, float(err.max()))
@@ -83,7 +85,8 @@ def test_batched_n3_agrees_with_each_seeds_reference(method):
     ref = reference(method, "default")
     seeds = [int(s) for s in ref["seeds"]]
     actions, metrics = replay(ref, seeds, method, steps=FIRST_STEPS)
-    assert set(metrics) == {k[len("s0_metric_") :] for k in ref.files if k.startswith("s0_metric_")}
+    assert {k[len("s0_metric_") :] for k in ref.files if k.startswith("s0_metric_")} == set(METRICS)
+    assert set(metrics) == {*METRICS, *DIAGNOSTICS, *SAMPLED}
     assert max_rel_error(ref, seeds, actions, metrics) <= 5e-4  # delta, coef near 0: relative
 
 
@@ -101,6 +104,8 @@ def test_single_seed_agent_agrees_with_the_native_reference():
                               bool(ref[f"s{seed}_truncated"][t]))  # fmt: skip
             assert a == pytest.approx(ref[f"s{seed}_action"][t], rel=1e-4, abs=1e-6), (seed, t)
             for k, v in m.items():
+                if k not in METRICS:
+                    continue  # a diagnostic: not in the reference
                 assert v == pytest.approx(ref[f"s{seed}_metric_{k}"][t], rel=1e-4, abs=1e-6), (
                     seed,
                     t,
@@ -115,7 +120,7 @@ def test_seed_alone_equals_seed_beside_others():
     a1, m1 = replay(ref, [1], "fffb", steps=120)
     assert np.array_equal(a3[:, 1], a1[:, 0])
     for k in m1:
-        assert np.array_equal(m3[k][:, 1], m1[k][:, 0]), k
+        assert np.array_equal(m3[k][:, 1], m1[k][:, 0], equal_nan=True), k
 
 
 def test_seeds_draw_from_their_own_generators():
@@ -248,7 +253,7 @@ def test_waiting_then_resuming_equals_never_waiting():
         got.append({k: v[1:] for k, v in _step_pair(core, t, [True, True]).items()})
     for w, g in zip(want, got, strict=True):
         for k in w:
-            assert np.array_equal(w[k], g[k]), k
+            assert np.array_equal(w[k], g[k], equal_nan=True), k
 
 
 def _step_pair(core, t, live):
@@ -277,7 +282,7 @@ def test_seed_state_moves_between_batch_and_single_agent():
         a1 = agent.act(obs[0])
         m1 = agent.observe(obs[0], a1, 1.0, nxt[0], False, False)
         assert np.array_equal(a[0], a1)
-        assert all(m[k][0] == m1[k] for k in m1)
+        assert all(np.array_equal(m[k][0], m1[k], equal_nan=True) for k in m1)
 
 
 # ---------------------------------------------------------------- the batched trainer and runner
@@ -430,4 +435,4 @@ def test_fused_kernels_match_the_eager_path_to_rounding():
     (a0, m0), (a1, m1) = out
     assert np.allclose(a0, a1, rtol=1e-5, atol=1e-6)
     for k in m0:
-        assert np.allclose(m0[k], m1[k], rtol=1e-4, atol=1e-6), k
+        assert np.allclose(m0[k], m1[k], rtol=1e-4, atol=1e-6, equal_nan=True), k

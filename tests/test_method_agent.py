@@ -59,7 +59,10 @@ def test_observe_metrics_are_floats_and_complete():
     needed = {"w", "d", "H_fb", "H_ff", "delta", "coef", "tau", "loss_value", "loss_model",
               "loss_traj", "nll_obs", "kl_z", "reg_a", "log_pi"}  # fmt: skip
     assert needed <= set(m)
-    assert all(isinstance(v, float) and np.isfinite(v) for v in m.values())
+    assert all(isinstance(v, float) for v in m.values())
+    # a sampled diagnostic is NaN on the steps it is not measured, every other metric is finite
+    assert all(np.isfinite(v) for k, v in m.items() if k not in agent.sampled_metrics)
+    assert np.isnan(m["value_bias"]) and np.isfinite(m["g_pg_fb"])  # no episode end; update 0
     with pytest.raises(RuntimeError, match="act"):
         agent.observe(toy_obs(1), a, 1.0, toy_obs(2), False, False)
 
@@ -200,13 +203,22 @@ def test_traces_are_zero_after_reset():
     assert agent.traces.divergence == 0.0
 
 
+def same_metrics(m1: list[dict], m2: list[dict]) -> bool:
+    """Step by step, the same metrics with the same values (NaN, a diagnostic not measured on
+    that step, equal to NaN)."""
+    return len(m1) == len(m2) and all(
+        a.keys() == b.keys() and np.array_equal(list(a.values()), list(b.values()), equal_nan=True)
+        for a, b in zip(m1, m2, strict=True)
+    )
+
+
 def test_same_seed_gives_identical_metrics_and_different_seed_does_not():
     a1, m1 = run(make(seed=11), 200)
     a2, m2 = run(make(seed=11), 200)
-    assert m1 == m2  # element by element, every metric of every step
+    assert same_metrics(m1, m2)  # element by element, every metric of every step
     assert all(np.array_equal(x, y) for x, y in zip(a1, a2, strict=True))
     _, m3 = run(make(seed=12), 20)
-    assert m3 != m1[:20]
+    assert not same_metrics(m3, m1[:20])
 
 
 def test_global_rng_untouched():
@@ -226,7 +238,7 @@ def test_state_dict_round_trip_continues_identically(optimizer):
     clone.load_state_dict(state)
     a1, m1 = run(agent, 25, start=30, reset_every=1000)
     a2, m2 = run(clone, 25, start=30, reset_every=1000)
-    assert m1 == m2
+    assert same_metrics(m1, m2)
     assert all(np.array_equal(x, y) for x, y in zip(a1, a2, strict=True))
 
 
@@ -242,7 +254,7 @@ def test_fast_optimizer_agent_matches_tlaprop_agent():
     _, m_ref = run(make(seed=7, optimizer="tlaprop"), 40)
     for a, b in zip(m_fast, m_ref, strict=True):
         for k in a:
-            assert a[k] == pytest.approx(b[k], rel=1e-3, abs=1e-5), k
+            assert a[k] == pytest.approx(b[k], rel=1e-3, abs=1e-5, nan_ok=True), k
 
 
 def test_episode_seed_reproduces_episode_draws():
