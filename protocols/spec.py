@@ -34,6 +34,7 @@ Schema (every key but ``name``, ``tasks``, ``methods`` has a default)::
     [success]                           # overrides of the tasks' success rule
     window = 30
     threshold = 950
+    obvious_failure_below = 500         # a second reading: final-window mean below it
 
     [overrides.fffb]                    # config fields of one method
     tau = 1.0
@@ -91,7 +92,7 @@ _TOP = {
 }
 _TRAIN = {"failure"}
 _EVAL = {"every", "episodes", "policies", "failures"}
-_SUCCESS = {"window", "threshold"}
+_SUCCESS = {"window", "threshold", "obvious_failure_below"}
 #: keys of a claim; the comparison keys say what "reproduced" means
 EXPECT_KEYS = {
     "metric",
@@ -340,8 +341,9 @@ def loads(
     check.keys(success, _SUCCESS, "success.")
     if "window" in success:
         check.int_(success["window"], "success.window", 1)
-    if "threshold" in success and not isinstance(success["threshold"], int | float):
-        raise check.fail("success.threshold", f"must be a number, got {success['threshold']!r}")
+    for key in ("threshold", "obvious_failure_below"):
+        if key in success and not isinstance(success[key], int | float):
+            raise check.fail(f"success.{key}", f"must be a number, got {success[key]!r}")
 
     overrides = raw.get("overrides", {})
     for method, fields in overrides.items():

@@ -25,6 +25,8 @@ Claim metrics (the ``metric`` of an ``[[expect]]`` block). A claim selects runs 
 ``successes``                number of successful runs
 ``unsuccessful``             number of done runs that are not successes
 ``success_rate``             successes / done runs
+``not_obvious_failure_rate`` the share of done runs that are not obvious failures (the success
+                             rule's second reading, ``obvious_failure_below``)
 ``final_w``                  mean over successful runs of their mean w over the success window
 ``final_w_unsuccessful``     the same over unsuccessful runs (the paper: "fixed on almost 1")
 ``peak_w``                   max over episodes of the across-success-runs mean w

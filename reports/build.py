@@ -148,6 +148,15 @@ def _split(w: _Writer, s: Section) -> None:
     w.add(Heading("Success / failure split (Fig. 5)", 3))
     split = tables.split_table(s)
     w.table(split, "split", "done runs split by the task's success rule")
+    if split["obvious_failures"].notna().any():
+        w.add(
+            Text(
+                "Two readings of success: the strict rule (the primary claim) and, where the "
+                "task's rule has one, a second one, *not an obvious failure* (rule column: its "
+                "bound and where it comes from). Runs between the two bounds are neither "
+                "successes nor obvious failures."
+            )
+        )
     for _, row in split.iterrows():
         has_w = (
             "w" in s.episodes
@@ -191,7 +200,9 @@ def _ablation(w: _Writer, s: Section, reps: int, seed: int) -> None:
             f"{reps} replications, seed {seed}). episodes_to_threshold: median episodes trained "
             "until the rolling success-window mean first reached the threshold, over the runs "
             "that did; never: runs that did not. poi_vs_fffb: rliable's probability of "
-            "improvement of the method's final scores over fffb's, with its interval."
+            "improvement of the method's final scores over fffb's, with its interval. Rates: "
+            "95% Wilson intervals; 'not an obvious failure' is the success rule's second "
+            "reading, where the task's rule has one (see the split above)."
         ),
     )
     table = tables.ablation_table(s, reps=reps, seed=seed)
@@ -200,7 +211,6 @@ def _ablation(w: _Writer, s: Section, reps: int, seed: int) -> None:
         "ablation",
         "the CSV has the interval bounds as columns",
         display=_ablation_display(table),
-        success_rate=".0%",
     )
     for task in sorted(table["task"].unique()):
         w.figure(
@@ -226,7 +236,19 @@ def _ablation_display(t: pd.DataFrame) -> pd.DataFrame:
             "method": t["method"],
             "done": t["done"],
             "successes": t["successes"],
-            "success_rate": t["success_rate"],
+            "success rate [95% CI]": [
+                _rate(*r)
+                for r in zip(t["success_rate"], t["success_low"], t["success_high"], strict=True)
+            ],
+            "not an obvious failure [95% CI]": [
+                _rate(*r)
+                for r in zip(
+                    t["not_obvious_failure_rate"],
+                    t["not_obvious_failure_low"],
+                    t["not_obvious_failure_high"],
+                    strict=True,
+                )
+            ],
             "final score IQM [95% CI]": [
                 _interval(*r) + (f" ({FEW_RUNS_NOTE})" if n < FEW_RUNS else "")
                 for *r, n in zip(
@@ -247,6 +269,11 @@ def _ablation_display(t: pd.DataFrame) -> pd.DataFrame:
             ],
         }
     )
+
+
+def _rate(point, lo, hi) -> str:
+    """A proportion with its interval, in percent ("-": not measured)."""
+    return "-" if pd.isna(point) else f"{point:.0%} [{lo:.0%}, {hi:.0%}]"
 
 
 def _change(change: float, sd: float) -> str:

@@ -173,11 +173,19 @@ def _reached(section: Section, claim: dict[str, Any]) -> float:
     )
 
 
+def _not_obvious_failure_rate(section: Section, claim: dict[str, Any]) -> float:
+    judged = _runs(section, claim)["obvious_failure"].dropna()
+    if not len(judged):
+        raise NotEvaluable("the task's success rule has no second reading (obvious_failure_below)")
+    return float((~judged.astype(bool)).mean())
+
+
 METRICS: dict[str, Callable[[Section, dict[str, Any]], float]] = {
     "runs_done": lambda s, c: float(len(_runs(s, c))),
     "successes": lambda s, c: float(len(_successes(s, c))),
     "unsuccessful": lambda s, c: float(len(_runs(s, c)) - len(_successes(s, c))),
     "success_rate": lambda s, c: float(_runs(s, c)["success"].astype(bool).mean()),
+    "not_obvious_failure_rate": _not_obvious_failure_rate,
     "final_w": lambda s, c: _final_w(s, c, True),
     "final_w_unsuccessful": lambda s, c: _final_w(s, c, False),
     "peak_w": _peak_w,

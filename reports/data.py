@@ -40,8 +40,9 @@ class Section:
     #: ``protocol.json`` (``{"name", "hash", "source", "protocol"}``), None for a bare store
     protocol: dict[str, Any] | None
     #: one row per run: ``run_id, status, task, method, seed, ...`` and, for done runs,
-    #: ``episodes_done, success, final_score, final_w, reached_at`` (episodes trained when the
-    #: success window first reached the threshold; NaN: never), ``diverged``
+    #: ``episodes_done, success, obvious_failure`` (NA: no second reading), ``final_score,
+    #: final_w, reached_at`` (episodes trained when the success window first reached the
+    #: threshold; NaN: never), ``diverged``
     runs: pd.DataFrame
     #: training episodes of done runs (``protocols.store.load`` columns)
     episodes: pd.DataFrame
@@ -123,7 +124,15 @@ def _split(
 ) -> pd.DataFrame:
     extra = {
         k: []
-        for k in ("episodes_done", "success", "final_score", "final_w", "reached_at", "diverged")
+        for k in (
+            "episodes_done",
+            "success",
+            "obvious_failure",
+            "final_score",
+            "final_w",
+            "reached_at",
+            "diverged",
+        )
     }
     by_run = dict(tuple(episodes.groupby("run_id", sort=False))) if not episodes.empty else {}
     for _, run in runs.iterrows():
@@ -134,6 +143,8 @@ def _split(
         done = run["status"] == "done" and rule is not None and scores.size > 0
         extra["episodes_done"].append(int(scores.size))
         extra["success"].append(bool(rule(scores)) if done else pd.NA)
+        obvious = rule.obvious_failure(scores) if done else None
+        extra["obvious_failure"].append(pd.NA if obvious is None else obvious)
         extra["final_score"].append(rule.final_score(scores) if done else np.nan)
         w = rows["w"].to_numpy(float) if done and "w" in rows else np.array([])
         extra["final_w"].append(metrics.tail_mean(w, rule.window) if w.size else np.nan)
@@ -144,6 +155,7 @@ def _split(
         )
     out = runs.assign(**extra)
     out["success"] = out["success"].astype("boolean")
+    out["obvious_failure"] = out["obvious_failure"].astype("boolean")
     return out
 
 

@@ -14,6 +14,7 @@ that stopped early (a diverged run). A 1-D ``scores`` array is one run's curve.
 * ``ratio_of_means`` - mean(x) / mean(y), NaN when undefined
 * ``relative_score`` - a score relative to its clean score, NaN unless the clean score is positive
 * ``mean_change`` - mean(score - clean score), for scores of any sign
+* ``wilson`` - the Wilson score interval of a proportion (success rates)
 * ``Severity``, ``severity``, ``name_severity`` - the severity of a one-layer failure
 
 IQM, bootstrap intervals and probability of improvement are rliable's (``reports._rliable``).
@@ -44,7 +45,24 @@ __all__ = [
     "severity",
     "tail_mean",
     "valid",
+    "wilson",
 ]
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k / n (95% by default; NaN for n = 0).
+
+    >>> [round(x, 3) for x in wilson(5, 10)]
+    [0.237, 0.763]
+    >>> [round(x, 3) for x in wilson(0, 10)]
+    [0.0, 0.278]
+    """
+    if n == 0:
+        return math.nan, math.nan
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def valid(scores: np.ndarray) -> np.ndarray:

@@ -1,20 +1,30 @@
-"""Stage 1 of the sensitivity study: how often the state-blind FF policy dominates early.
+"""The cart-pole sensitivity study: one table (variant x metric, with intervals) and one figure
+per stage, from a results store of ``protocols/sensitivity-*.toml``. Metrics and windows were
+fixed in the protocols before their runs.
 
-A run is *FF-dominant* when its mean mixture ratio w over training episodes 15-29 is below 0.5
-(w < 0.5: the composed policy acts with pi_FF more often than with pi_FB). Per variant (method):
-the number of runs, the FF-dominant count and fraction with a 95% Wilson interval, and the mean
-w and mean score over the same episodes with 95% percentile-bootstrap intervals over runs.
-Metric and window were fixed in ``protocols/sensitivity-early.toml`` before its runs.
+Stage 1 (``early_table``, any store): a run is *FF-dominant* when its mean mixture ratio w over
+training episodes 15-29 is below 0.5 (the composed policy acts with pi_FF more often than with
+pi_FB). Per variant: the number of runs, the FF-dominant count and fraction with a 95% Wilson
+interval, and the mean w and mean score over the same episodes with 95% percentile-bootstrap
+intervals over runs.
+
+Stage 2 (``long_table``, stores of runs of at least ``LONG`` episodes): success under the strict
+rule (mean score of the final 30 episodes >= 950) and under the second reading (not an obvious
+failure: that mean >= 500), each with a 95% Wilson interval; *reached*: the trailing 10-episode
+mean score reaches 950 at some episode (and the median episode it first does); *late collapse*:
+after reaching, the trailing 10-episode mean falls below 475 (half the threshold); final w (mean
+over the final 30 episodes) with a bootstrap interval; FF-dominant early (stage 1's metric).
 
     python -m reports.sensitivity reference-results/sensitivity-early [--out DIR]
 
-prints the table (Markdown) and writes ``sensitivity.csv`` and ``sensitivity.png`` to ``DIR``
+prints the tables (Markdown) and writes ``sensitivity*.csv`` and ``sensitivity*.png`` to ``DIR``
 (default: the store's ``report/``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 
@@ -24,24 +34,14 @@ import pandas as pd
 from protocols import store
 from reports import metrics
 
-__all__ = ["WINDOW", "early_table", "main", "wilson"]
+__all__ = ["LONG", "WINDOW", "early_table", "long_table", "main"]
 
-#: the training episodes (0-based, inclusive) over which w and the score are averaged
+#: the training episodes (0-based, inclusive) over which w and the score are averaged (stage 1)
 WINDOW = (15, 29)
-
-
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion k / n (95% by default).
-
-    >>> [round(x, 3) for x in wilson(5, 10)]
-    [0.237, 0.763]
-    """
-    if n == 0:
-        return math.nan, math.nan
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+#: stage 2: the success rule (final window, threshold), the obvious-failure bound, the trailing
+#: window of "reached" and "collapse", and the shortest runs it is made for
+FINAL_WINDOW, THRESHOLD, OBVIOUS_BELOW, TRAILING = 30, 950.0, 500.0, 10
+LONG = 100
 
 
 def _boot_mean(x: np.ndarray) -> tuple[float, float]:
@@ -50,27 +50,34 @@ def _boot_mean(x: np.ndarray) -> tuple[float, float]:
     return float(lo[0]), float(hi[0])
 
 
-def early_table(results_dir: Path) -> pd.DataFrame:
-    """One row per method of the store's done runs (in the protocol's method order)."""
+def _done(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+    """The done runs, their episodes, and the methods in the protocol's order."""
     res = store.load(results_dir, include_incomplete=False)
     done = res.runs[res.runs["status"] == "done"]
     episodes = res.episodes[res.episodes["run_id"].isin(done["run_id"])]
-    lo, hi = WINDOW
-    window = episodes[(episodes["episode"] >= lo) & (episodes["episode"] <= hi)]
-    per_run = window.groupby("run_id")[["w", "score"]].mean()
-    per_run = per_run.join(done.set_index("run_id")[["method"]])
     order = list(dict.fromkeys(done["method"]))
     stored = Path(results_dir) / "protocol.json"
     if stored.exists():  # the protocol's order of its methods
-        import json
-
         listed = json.loads(stored.read_text()).get("protocol", {}).get("methods", [])
         order = [m for m in listed if m in order] + [m for m in order if m not in listed]
+    return done, episodes, order
+
+
+def _early_w(episodes: pd.DataFrame) -> pd.DataFrame:
+    lo, hi = WINDOW
+    window = episodes[(episodes["episode"] >= lo) & (episodes["episode"] <= hi)]
+    return window.groupby("run_id")[["w", "score"]].mean()
+
+
+def early_table(results_dir: Path) -> pd.DataFrame:
+    """One row per method of the store's done runs (in the protocol's method order)."""
+    done, episodes, order = _done(results_dir)
+    per_run = _early_w(episodes).join(done.set_index("run_id")[["method"]])
     rows = []
     for method in order:
         part = per_run[per_run["method"] == method]
         n, k = len(part), int((part["w"] < 0.5).sum())
-        f_lo, f_hi = wilson(k, n)
+        f_lo, f_hi = metrics.wilson(k, n)
         w_lo, w_hi = _boot_mean(part["w"].to_numpy())
         s_lo, s_hi = _boot_mean(part["score"].to_numpy())
         rows.append({
@@ -80,6 +87,130 @@ def early_table(results_dir: Path) -> pd.DataFrame:
             "mean_score": float(part["score"].mean()), "score_low": s_lo, "score_high": s_hi,
         })  # fmt: skip
     return pd.DataFrame(rows)
+
+
+def run_outcome(scores: np.ndarray) -> dict[str, float]:
+    """Stage 2's per-run metrics from its training scores (episode order).
+
+    >>> up = [0.0] * 20 + [1000.0] * 280
+    >>> o = run_outcome(np.array(up))
+    >>> o["success"], o["obvious_failure"], o["reached_at"], o["collapse_at"]
+    (True, False, 30.0, nan)
+    >>> o = run_outcome(np.array(up[:200] + [100.0] * 100))
+    >>> o["success"], o["obvious_failure"], o["collapse_at"]
+    (False, True, 206.0)
+    """
+    final = float(scores[-FINAL_WINDOW:].mean())
+    reached = metrics.first_reach(scores, THRESHOLD, TRAILING)
+    collapse = math.nan
+    if reached is not None:
+        trailing = np.convolve(scores, np.ones(TRAILING) / TRAILING, mode="valid")
+        # trailing[j] is the mean of episodes j .. j + TRAILING - 1, known after j + TRAILING
+        after = np.flatnonzero(trailing[reached - TRAILING + 1 :] < THRESHOLD / 2)
+        if after.size:
+            collapse = float(after[0] + reached + 1)
+    return {
+        "success": final >= THRESHOLD,
+        "obvious_failure": final < OBVIOUS_BELOW,
+        "final_score": final,
+        "reached_at": math.nan if reached is None else float(reached),
+        "collapse_at": collapse,
+    }
+
+
+def long_table(results_dir: Path) -> pd.DataFrame:
+    """Stage 2: one row per method of the store's done runs (in the protocol's method order)."""
+    done, episodes, order = _done(results_dir)
+    early = _early_w(episodes)
+    per_run = []
+    for rid, g in episodes.sort_values("episode").groupby("run_id", sort=False):
+        scores, w = g["score"].to_numpy(float), g["w"].to_numpy(float)
+        if scores.size < LONG:
+            continue
+        per_run.append({"run_id": rid, **run_outcome(scores),
+                        "final_w": float(w[-FINAL_WINDOW:].mean()),
+                        "ff_dominant": bool(early.loc[rid, "w"] < 0.5)})  # fmt: skip
+    if not per_run:
+        return pd.DataFrame()
+    per_run = pd.DataFrame(per_run).set_index("run_id").join(done.set_index("run_id")[["method"]])
+    rows = []
+    for method in order:
+        part = per_run[per_run["method"] == method]
+        n = len(part)
+        if not n:
+            continue
+        k, kept = int(part["success"].sum()), int((~part["obvious_failure"]).sum())
+        reached, collapsed = part["reached_at"].notna(), part["collapse_at"].notna()
+        w_lo, w_hi = _boot_mean(part["final_w"].to_numpy())
+        rows.append({
+            "method": method, "runs": n,
+            "successes": k, "success_low": metrics.wilson(k, n)[0],
+            "success_high": metrics.wilson(k, n)[1],
+            "not_obvious": kept, "not_obvious_low": metrics.wilson(kept, n)[0],
+            "not_obvious_high": metrics.wilson(kept, n)[1],
+            "reached": int(reached.sum()),
+            "reached_at_median": float(part.loc[reached, "reached_at"].median())
+            if reached.any() else math.nan,
+            "collapsed": int(collapsed.sum()),
+            "final_w": float(part["final_w"].mean()), "final_w_low": w_lo, "final_w_high": w_hi,
+            "ff_dominant_early": int(part["ff_dominant"].sum()),
+            "success_seeds": " ".join(str(int(s)) for s in sorted(
+                done.set_index("run_id").loc[part.index[part["success"]], "seed"])) or "-",
+        })  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def long_markdown(table: pd.DataFrame) -> str:
+    lines = [
+        f"| variant | runs | success (final {FINAL_WINDOW} >= {THRESHOLD:g}) [95% Wilson] | "
+        f"not an obvious failure (>= {OBVIOUS_BELOW:g}) [95% Wilson] | reached {THRESHOLD:g} "
+        f"(median episode) | late collapses | final w [95% CI] | FF-dominant early |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in table.itertuples():
+        at = "-" if math.isnan(r.reached_at_median) else f"{r.reached_at_median:.0f}"
+        lines.append(
+            f"| {r.method} | {r.runs} | {r.successes} ({r.successes / r.runs:.0%}) "
+            f"[{r.success_low:.0%}, {r.success_high:.0%}] | {r.not_obvious} "
+            f"({r.not_obvious / r.runs:.0%}) [{r.not_obvious_low:.0%}, {r.not_obvious_high:.0%}] "
+            f"| {r.reached} ({at}) | {r.collapsed} | {r.final_w:.2f} "
+            f"[{r.final_w_low:.2f}, {r.final_w_high:.2f}] | {r.ff_dominant_early} |"
+        )
+    return "\n".join(lines)
+
+
+def long_figure(table: pd.DataFrame):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 0.45 * len(table) + 1.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_r, ax_w = fig.subplots(1, 2, sharey=True)
+    y = np.arange(len(table))
+    n = table["runs"].to_numpy(float)
+    for col, lo, hi, color, label, dy in (
+        ("successes", "success_low", "success_high", "#1f77b4", "success (strict)", -0.12),
+        ("not_obvious", "not_obvious_low", "not_obvious_high", "#2ca02c", "not an obvious "
+         "failure", 0.12),
+    ):  # fmt: skip
+        rate = table[col].to_numpy(float) / n
+        ax_r.errorbar(rate, y + dy, xerr=[rate - table[lo], table[hi] - rate], fmt="o",
+                      color=color, capsize=4, label=label)  # fmt: skip
+    ax_r.axvline(25 / 30, color="grey", ls=":", lw=1, label="paper: 25 of 30")
+    ax_r.set_yticks(y, table["method"])
+    ax_r.invert_yaxis()
+    ax_r.set_xlim(0, 1)
+    ax_r.set_xlabel("share of runs, 95% Wilson interval")
+    ax_r.legend(fontsize=8, loc="lower right")
+    fw = table["final_w"].to_numpy(float)
+    ax_w.errorbar(fw, y, xerr=[fw - table["final_w_low"], table["final_w_high"] - fw], fmt="o",
+                  color="#ff7f0e", capsize=4)  # fmt: skip
+    ax_w.axvspan(0.6, 0.8, color="grey", alpha=0.15, lw=0)
+    ax_w.set_xlim(0, 1)
+    ax_w.set_xlabel(f"final w (mean over the last {FINAL_WINDOW} episodes), 95% bootstrap CI; "
+                    "shaded: the paper's ~0.7")  # fmt: skip
+    fig.suptitle("cart-pole sensitivity, stage 2: success and final w per variant", wrap=True)
+    return fig
 
 
 def markdown(table: pd.DataFrame) -> str:
@@ -131,13 +262,21 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args.dir)
     import protocols.sensitivity  # noqa: F401  (registers the variants)
 
-    table = early_table(root)
     out = Path(args.out) if args.out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
+    table = early_table(root)
     table.to_csv(out / "sensitivity.csv", index=False)
     figure(table).savefig(out / "sensitivity.png", dpi=100, metadata={"Software": None})
     print(markdown(table))
     print(f"wrote {out / 'sensitivity.csv'} and {out / 'sensitivity.png'}")
+    long = long_table(root)
+    if len(long):
+        long.to_csv(out / "sensitivity-long.csv", index=False)
+        long_figure(long).savefig(out / "sensitivity-long.png", dpi=100,
+                                  metadata={"Software": None})  # fmt: skip
+        print()
+        print(long_markdown(long))
+        print(f"wrote {out / 'sensitivity-long.csv'} and {out / 'sensitivity-long.png'}")
     return 0
 
 

@@ -60,21 +60,26 @@ def status_table(section: Section) -> pd.DataFrame:
 
 
 def split_table(section: Section) -> pd.DataFrame:
-    """Successes and unsuccessful runs (done runs, by the task's success rule)."""
+    """Successes and unsuccessful runs (done runs, by the task's success rule), and the obvious
+    failures among the unsuccessful where the rule has that second reading (NA otherwise)."""
     cols = [
         *_KEY,
         "rule",
         "done",
         "successes",
         "unsuccessful",
+        "obvious_failures",
         "success_seeds",
         "unsuccessful_seeds",
+        "obvious_failure_seeds",
     ]
     done = section.done
     rows = []
     for (task, method), g in done.groupby(_KEY, sort=False) if len(done) else []:
         rule = section.rules.get(task)
         ok = g["success"].fillna(False).astype(bool)
+        second = bool(g["obvious_failure"].notna().any())  # the rule has a second reading
+        obvious = g["obvious_failure"].fillna(False).astype(bool)
         rows.append(
             {
                 "task": task,
@@ -83,8 +88,10 @@ def split_table(section: Section) -> pd.DataFrame:
                 "done": len(g),
                 "successes": int(ok.sum()),
                 "unsuccessful": int((~ok & g["success"].notna()).sum()),
+                "obvious_failures": int(obvious.sum()) if second else pd.NA,
                 "success_seeds": _seeds(g.loc[ok, "seed"]),
                 "unsuccessful_seeds": _seeds(g.loc[~ok & g["success"].notna(), "seed"]),
+                "obvious_failure_seeds": _seeds(g.loc[obvious, "seed"]) if second else "",
             }
         )
     return pd.DataFrame(rows, columns=cols)
@@ -120,6 +127,11 @@ def ablation_table(
         "done",
         "successes",
         "success_rate",
+        "success_low",
+        "success_high",
+        "not_obvious_failure_rate",
+        "not_obvious_failure_low",
+        "not_obvious_failure_high",
         "final_score_iqm",
         "final_score_low",
         "final_score_high",
@@ -150,13 +162,23 @@ def ablation_table(
         point, lo, hi = iqm.get(f"{task}|{method}", (np.nan,) * 3)
         reached = g["reached_at"].dropna()
         p = poi.get(f"{task}|{method}|{reference}", (np.nan,) * 3)
+        n, k = len(g), int(g["success"].astype(bool).sum())
+        judged = g["obvious_failure"].dropna().astype(bool)
+        kept = int((~judged).sum())
+        second = (kept / len(judged), *metrics.wilson(kept, len(judged))) if len(judged) else (
+            np.nan, np.nan, np.nan)  # fmt: skip
         rows.append(
             {
                 "task": task,
                 "method": method,
                 "done": len(g),
-                "successes": int(g["success"].astype(bool).sum()),
-                "success_rate": float(g["success"].astype(bool).mean()),
+                "successes": k,
+                "success_rate": k / n,
+                "success_low": metrics.wilson(k, n)[0],
+                "success_high": metrics.wilson(k, n)[1],
+                "not_obvious_failure_rate": second[0],
+                "not_obvious_failure_low": second[1],
+                "not_obvious_failure_high": second[2],
                 "final_score_iqm": point,
                 "final_score_low": lo,
                 "final_score_high": hi,

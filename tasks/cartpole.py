@@ -57,7 +57,16 @@ register(
         obs_labels=("x", "x_dot", "cos_theta", "sin_theta", "theta_dot"),
         action_size=1,
         max_episode_steps=1000,
-        success=SuccessRule(threshold=950.0, window=30, source="env reward_threshold"),
+        success=SuccessRule(
+            threshold=950.0,
+            window=30,
+            source="env reward_threshold",
+            obvious_failure_below=500.0,
+            obvious_source=(
+                "the paper's 'obvious failures' (section 6.2) read as below half the maximum "
+                "score; a second reading, added after the first 10-seed run"
+            ),
+        ),
         tags=frozenset({"paper", "cartpole", "bullet", "quick"}),
         failure_presets=CARTPOLE_PRESETS,
     )

@@ -46,18 +46,34 @@ class SuccessRule:
     True
     >>> SuccessRule(threshold=950.0, window=3)([1000, 1000, 1000, 0])
     False
+
+    ``obvious_failure_below`` adds a second, weaker reading: a run is an *obvious failure* when
+    the same final-window mean is below it (the runs between the two are neither).
+
+    >>> rule = SuccessRule(threshold=950.0, window=3, obvious_failure_below=500.0)
+    >>> rule.obvious_failure([1000, 1000, 400, 400, 400]), rule.obvious_failure([700, 600, 500])
+    (True, False)
     """
 
     threshold: float
     window: int = 30
     #: where the threshold comes from, for the report
     source: str = ""
+    #: the second reading's bound (None: none), and where it comes from
+    obvious_failure_below: float | None = None
+    obvious_source: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.window, int) or self.window < 1:
             raise ValueError(f"window must be a positive integer, got {self.window!r}")
         if not math.isfinite(self.threshold):
             raise ValueError(f"threshold must be finite, got {self.threshold!r}")
+        bound = self.obvious_failure_below
+        if bound is not None and not (math.isfinite(bound) and bound <= self.threshold):
+            raise ValueError(
+                f"obvious_failure_below must be finite and at most the threshold "
+                f"({self.threshold:g}), got {bound!r}"
+            )
 
     def final_score(self, scores: Sequence[float]) -> float:
         """Mean of the final ``window`` scores (fewer if the run is shorter; nan if empty)."""
@@ -67,9 +83,20 @@ class SuccessRule:
     def __call__(self, scores: Sequence[float]) -> bool:
         return bool(self.final_score(scores) >= self.threshold)
 
+    def obvious_failure(self, scores: Sequence[float]) -> bool | None:
+        """The second reading: the final-window mean is below ``obvious_failure_below`` (None
+        when the rule has no second reading)."""
+        if self.obvious_failure_below is None:
+            return None
+        return bool(self.final_score(scores) < self.obvious_failure_below)
+
     def describe(self) -> str:
         text = f"mean of last {self.window} >= {self.threshold:g}"
-        return f"{text} ({self.source})" if self.source else text
+        text = f"{text} ({self.source})" if self.source else text
+        if self.obvious_failure_below is not None:
+            second = f"obvious failure: that mean < {self.obvious_failure_below:g}"
+            text += f"; {second} ({self.obvious_source})" if self.obvious_source else f"; {second}"
+        return text
 
     def replace(self, **changes: Any) -> SuccessRule:
         return dataclasses.replace(self, **changes)

@@ -19,6 +19,7 @@ import pandas as pd
 import pytest
 
 import reports
+import tasks
 from protocols import store
 from reports import _rliable, claims, figures, metrics, tables
 from reports.data import load_section
@@ -253,6 +254,43 @@ def test_split_counts_and_membership(built):
     assert not (out / "figures/synthetic-cartpole-bullet-ac-decomposition.png").exists()
 
 
+def test_the_second_reading_of_success_counts_obvious_failures(built, tmp_path):
+    """cart-pole's rule reads a final-window mean below 500 as an obvious failure: the
+    synthetic failures (final 50) are; the rates carry Wilson intervals; a protocol can move
+    the bound, and the claim metric follows."""
+    proto, out, _ = built
+    section = load_section(proto)
+    split = tables.split_table(section).set_index("method")
+    assert split.loc["fffb", "obvious_failures"] == 2
+    assert split.loc["fffb", "obvious_failure_seeds"] == "1 3"
+    assert "obvious failure: that mean < 500" in split.loc["fffb", "rule"]
+    table = tables.ablation_table(section, reps=50).set_index("method")
+    row = table.loc["fffb"]
+    assert row["not_obvious_failure_rate"] == pytest.approx(0.6)
+    assert (row["success_low"], row["success_high"]) == pytest.approx(metrics.wilson(3, 5))
+    assert (row["not_obvious_failure_low"], row["not_obvious_failure_high"]) == pytest.approx(
+        metrics.wilson(3, 5)
+    )
+    assert claims.measure(section, {"metric": "not_obvious_failure_rate"}) == pytest.approx(0.6)
+    assert "not an obvious failure" in (out / "report.md").read_text()
+
+    moved = make_store(tmp_path)
+    spec = json.loads((moved / "protocol.json").read_text())
+    spec["protocol"]["success"]["obvious_failure_below"] = 40
+    store.write_json(moved / "protocol.json", spec)
+    section = load_section(moved)
+    assert tables.split_table(section).set_index("method").loc["fffb", "obvious_failures"] == 0
+    assert claims.measure(section, {"metric": "not_obvious_failure_rate"}) == 1.0
+
+
+def test_a_rule_without_a_second_reading_leaves_it_unmeasured():
+    rule = tasks.get("cartpole-bullet").success.replace(obvious_failure_below=None)
+    assert rule.obvious_failure([0.0] * 40) is None
+    assert "obvious" not in rule.describe()
+    with pytest.raises(ValueError, match="at most the threshold"):
+        rule.replace(obvious_failure_below=2000.0)
+
+
 def test_ablation_matches_rliable(built):
     proto, out, _ = built
     section = load_section(proto)
@@ -475,7 +513,7 @@ def test_html_renders_in_chromium(built, tmp_path):
             "--disable-sync",
             f"--user-data-dir={tmp_path / 'profile'}",
             f"--screenshot={shot}",
-            "--window-size=1200,2000",
+            "--window-size=1200,3000",
             (out / "report.html").as_uri(),
         ],
         capture_output=True,
@@ -484,7 +522,7 @@ def test_html_renders_in_chromium(built, tmp_path):
     )
     assert proc.returncode == 0 and shot.exists(), proc.stderr[-2000:]
     pixels = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
-    assert pixels.shape[:2] == (2000, 1200)
+    assert pixels.shape[:2] == (3000, 1200)
     assert pixels.std() > 20  # not blank
     # colour from the figures (the success band is blue), not just black text on white
     blue = (pixels[..., 2] > 150) & (pixels[..., 0] < 120)

@@ -1,0 +1,64 @@
+"""Stage 2 of the sensitivity study's report (``reports.sensitivity.long_table``) on a synthetic
+store whose runs' outcomes are known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from protocols import store
+from reports import metrics, sensitivity
+
+EPISODES = 300
+
+
+def _run(root, method: str, seed: int, scores: np.ndarray, w: np.ndarray) -> None:
+    run = {"task": "cartpole-bullet", "method": method, "seed": seed, "episodes": EPISODES,
+           "overrides": {}, "train_failure": [], "max_episode_steps": None,
+           "eval": {"every": 0, "episodes": 0, "policies": [], "failures": []},
+           "checkpoint_every": 0}  # fmt: skip
+    rid = store.run_id(run)
+    store.write_json(root / rid / store.SPEC, {"run_id": rid, "run": run})
+    rows = pd.DataFrame({"episode": np.arange(EPISODES), "steps": 10, "score": scores, "w": w,
+                         "wall_s": 0.0, "diverged": False})  # fmt: skip
+    store.write_parquet(root / rid / store.EPISODES, rows)
+    store.mark_done(root / rid)
+
+
+def test_long_table_counts_each_outcome(tmp_path):
+    rise = np.r_[np.zeros(40), np.full(EPISODES - 40, 1000.0)]  # reaches at 50, succeeds
+    collapse = np.r_[np.zeros(40), np.full(160, 1000.0), np.full(100, 600.0)]  # not obvious
+    crash = np.r_[np.zeros(40), np.full(160, 1000.0), np.full(100, 100.0)]  # collapses at 206
+    never = np.full(EPISODES, 20.0)
+    w_fb, w_ff = np.full(EPISODES, 0.7), np.r_[np.full(30, 0.2), np.full(EPISODES - 30, 0.9)]
+    for seed, (scores, w) in enumerate([(rise, w_fb), (collapse, w_fb), (crash, w_ff),
+                                        (never, w_ff)]):  # fmt: skip
+        _run(tmp_path, "fffb", seed, scores, w)
+    _run(tmp_path, "fffb-tau-0.1", 0, rise, w_fb)
+    store.write_json(tmp_path / "protocol.json",
+                     {"protocol": {"methods": ["fffb-tau-0.1", "fffb"]}})  # fmt: skip
+
+    table = sensitivity.long_table(tmp_path).set_index("method")
+    assert list(table.index) == ["fffb-tau-0.1", "fffb"]  # the protocol's order
+    row = table.loc["fffb"]
+    assert (row["runs"], row["successes"], row["not_obvious"]) == (4, 1, 2)
+    assert (row["success_low"], row["success_high"]) == pytest.approx(metrics.wilson(1, 4))
+    assert (row["reached"], row["reached_at_median"], row["collapsed"]) == (3, 50.0, 1)
+    assert row["final_w"] == pytest.approx((0.7 + 0.7 + 0.9 + 0.9) / 4)
+    assert row["ff_dominant_early"] == 2  # w 0.2 over episodes 15-29
+    assert row["success_seeds"] == "0"
+    text = sensitivity.long_markdown(table.reset_index())
+    assert "| fffb | 4 | 1 (25%)" in text and "| 3 (50) | 1 |" in text
+
+
+def test_runs_shorter_than_stage_2s_are_left_to_stage_1(tmp_path):
+    _run(tmp_path, "fffb", 0, np.zeros(EPISODES), np.ones(EPISODES))
+    assert len(sensitivity.long_table(tmp_path)) == 1
+    short = tmp_path / "short"
+    for seed in range(2):
+        _run(short, "fffb", seed, np.zeros(EPISODES), np.ones(EPISODES))
+    # a store of runs of 30 episodes (stage 1) has no stage-2 table
+    for p in short.glob("*/episodes.parquet"):
+        store.write_parquet(p, pd.read_parquet(p).iloc[:30])
+    assert sensitivity.long_table(short).empty
