@@ -187,6 +187,15 @@ class OnlineActorCriticBase(Agent):
             "generator": self.gen.get_state(),
         }  # fmt: skip
 
+    def policy_state(self) -> dict[str, Any]:
+        """The networks' weights (acting uses the policy head, and the LSTM where there is one;
+        the value net is kept too, a few kB)."""
+        return {k: v.detach().clone() for k, v in self.nets.state_dict().items()}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        self.nets.load_state_dict(state)  # copies in place: the flat views survive
+        self.flat.check_views()
+
     def _load_common_state(self, state: dict[str, Any]) -> None:
         self.nets.load_state_dict(state["nets"])  # copies in place: the flat views survive
         self.target_value.load_state_dict(state["target_value"])

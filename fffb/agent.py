@@ -73,6 +73,16 @@ class Agent(abc.ABC):
     modes: ClassVar[tuple[str, ...]] = ("composed",)
     sampled_metrics: ClassVar[frozenset[str]] = frozenset()
 
+    def policy_state(self) -> dict[str, Any] | None:
+        """What acting needs (weights, fixed reservoirs; no optimizer or trace state), as a dict
+        of tensors: a finished run keeps it as its ``policy.pt``. None (the default): the agent
+        does not support it, and its runs keep no policy."""
+        return None
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        """Put a :meth:`policy_state` into this agent (built with the same configuration)."""
+        raise NotImplementedError(f"{type(self).__name__} keeps no policy state")
+
     @abc.abstractmethod
     def reset(self, seed: int | None = None) -> None:
         """Episode start: clear the recurrent state and the eligibility traces."""

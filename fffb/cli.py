@@ -291,8 +291,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     if not source.is_dir():
         raise UsageError(f"no such results directory: {source}")
     _check_writable(Path(args.dest), "DEST")
-    copied = store.export_finished(source, Path(args.dest))
-    print(f"copied {len(copied)} finished runs of {source} to {args.dest} (no checkpoints)")
+    copied = store.export_finished(source, Path(args.dest), policies=args.policies)
+    kept = "with their policies" if args.policies else "no policies"
+    print(f"copied {len(copied)} finished runs of {source} to {args.dest} (no checkpoints, {kept})")
     return 0
 
 
@@ -420,6 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("dir", help="a protocol's results directory")
     p.add_argument("dest", help="where to copy them (e.g. reference-results/<protocol>)")
+    p.add_argument("--policies", action="store_true",
+                   help="copy each run's trained policy.pt too (~1 MB a run)")  # fmt: skip
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("status", help="show done / incomplete / failed runs of a results dir")

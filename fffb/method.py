@@ -777,6 +777,26 @@ class BatchedFFFB:
         if "optimizer" in state:
             self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
 
+    def policy_state(self, i: int) -> dict[str, Any]:
+        """Seed i's acting state (``FFFBAgent.policy_state``): all its parameters (the heads
+        act, and w needs both) and its ESN reservoirs; no optimizer, trace or target state."""
+        out = {"flat": self.flat[i].detach().clone()}
+        out.update({f"esn.{k}": v[i].detach().clone() for k, v in self.esn_buffers.items()})
+        return out
+
+    def load_policy_state(self, i: int, state: dict[str, Any]) -> None:
+        """Put a :meth:`policy_state` into row i (values copied: every view stays valid)."""
+        want = {"flat": self.flat[i], **{f"esn.{k}": v[i] for k, v in self.esn_buffers.items()}}
+        if set(state) != set(want):
+            raise ValueError(f"policy state has {sorted(state)}, this agent needs {sorted(want)}")
+        for k, v in want.items():
+            if tuple(state[k].shape) != tuple(v.shape):
+                raise ValueError(
+                    f"policy state {k!r} has shape {tuple(state[k].shape)}, this agent's is "
+                    f"{tuple(v.shape)}: another configuration or task"
+                )
+            v.copy_(state[k])
+
     def seed_state(self, i: int) -> dict[str, Any]:
         """Seed i's state alone (the state of an :class:`FFFBAgent`, N = 1)."""
         tensors = {k: v[i : i + 1].detach().clone() for k, v in self._state_tensors().items()}
@@ -979,4 +999,11 @@ class FFFBAgent(Agent):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.core.load_state_dict(state)
+        self.flat.check_views()
+
+    def policy_state(self) -> dict[str, Any]:
+        return self.core.policy_state(0)
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        self.core.load_policy_state(0, state)
         self.flat.check_views()

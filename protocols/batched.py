@@ -28,6 +28,7 @@ import pandas as pd
 import torch
 
 import tasks
+from fffb.method import FFFBAgent
 from protocols import failures, methods, store
 from protocols.train import (
     CHECKPOINT,
@@ -40,6 +41,7 @@ from protocols.train import (
     agent_seed,
     episode_seed,
     eval_seed,
+    keep_policy,
     make_env,
     record_session,
     resume_point,
@@ -151,6 +153,9 @@ def train_group(
         for e in eval_envs[i].values():
             e.close()
         _write_frames(outs[i], rows[i], eval_rows[i])
+        if not diverged[i]:
+            keep_policy(outs[i], specs[i], episode[i], FFFBAgent, core.cfg, core.policy_state(i),
+                        envs[i])  # fmt: skip
         (outs[i] / CHECKPOINT).unlink(missing_ok=True)
         store.mark_done(outs[i])
         finished[i] = True

@@ -53,6 +53,7 @@ EPISODES = "episodes.parquet"
 EVALS = "evals.parquet"
 DONE = "done"
 ERROR = "error.json"
+POLICY = "policy.pt"  # a finished run's trained policy (protocols.policy)
 
 #: the distributions whose versions every spec records
 _PACKAGES = (
@@ -208,11 +209,12 @@ def provenance() -> dict[str, Any]:
     }
 
 
-def export_finished(source: Path, dest: Path) -> list[Path]:
+def export_finished(source: Path, dest: Path, *, policies: bool = False) -> list[Path]:
     """Copy the finished (``done``) runs of a protocol's store ``source`` to ``dest``, with their
     ``spec.json``, ``episodes.parquet``, ``evals.parquet`` and ``done`` (no checkpoint, no
     temporary file), and the store's ``protocol.json``: results to commit, from which reports
-    rebuild, and which a later sweep into ``dest`` skips as done. Returns the runs copied."""
+    rebuild, and which a later sweep into ``dest`` skips as done. ``policies``: their
+    ``policy.pt`` too (~1 MB a run). Returns the runs copied."""
     import shutil
 
     source, dest = Path(source), Path(dest)
@@ -222,7 +224,7 @@ def export_finished(source: Path, dest: Path) -> list[Path]:
             continue
         target = dest / run_dir.relative_to(source)
         target.mkdir(parents=True, exist_ok=True)
-        for name in (SPEC, EPISODES, EVALS, DONE):
+        for name in (SPEC, EPISODES, EVALS, DONE, *([POLICY] if policies else [])):
             if (run_dir / name).exists():
                 shutil.copy2(run_dir / name, target / name)
         copied.append(target)

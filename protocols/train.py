@@ -28,6 +28,7 @@ import torch
 
 import tasks
 from protocols import failures, methods, store
+from protocols import policy as policy_file
 
 __all__ = [
     "RunResult",
@@ -386,6 +387,19 @@ def _eval_due(schedule: dict[str, Any] | None, trained: int, total: int) -> bool
     return trained == total or (every > 0 and trained % every == 0)
 
 
+def keep_policy(out: Path, spec: RunSpec, trained: int, agent_class: type, config, state,
+                env) -> None:  # fmt: skip
+    """Write a finished run's ``policy.pt`` (:mod:`protocols.policy`); nothing for an agent
+    without a policy state."""
+    if state is None:
+        return
+    policy_file.save(out, policy_file.payload(
+        agent_class, config, int(np.prod(env.observation_space.shape)), env.action_space.low,
+        env.action_space.high, agent_seed(spec.seed), state, run_id=spec.run_id,
+        method=spec.method, task=spec.task, episodes_trained=int(trained),
+    ))  # fmt: skip
+
+
 def _save_checkpoint(out: Path, trained: int, agent, rows, eval_rows) -> None:
     import io
 
@@ -505,6 +519,8 @@ def train_run(
     for eval_env in eval_envs.values():
         eval_env.close()
     _write_frames(out, rows, eval_rows)
+    if not diverged and getattr(agent, "cfg", None) is not None:
+        keep_policy(out, spec, len(rows), type(agent), agent.cfg, agent.policy_state(), env)
     (out / CHECKPOINT).unlink(missing_ok=True)
     store.mark_done(out)
     return RunResult(run_dir=out, episodes=pd.DataFrame(rows), diverged=diverged)

@@ -1,0 +1,72 @@
+"""A finished run keeps its trained policy (``policy.pt``, :mod:`protocols.policy`): loaded
+alone, it acts exactly as the trained agent did at the end of training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from protocols import methods, policy, store
+from protocols.train import CHECKPOINT, RunSpec, agent_seed, make_env, method_overrides, train_run
+
+SHORT = {"task": "cartpole-bullet", "max_episode_steps": 15}
+
+
+def _trained_agent(spec: RunSpec, checkpoint):
+    """The agent of a checkpoint, built as the trainer builds it."""
+    env = make_env(spec)
+    agent = methods.make(spec.method, env.observation_space, env.action_space,
+                         seed=agent_seed(spec.seed), **method_overrides(spec))  # fmt: skip
+    agent.load_state_dict(torch.load(checkpoint, weights_only=True)["agent"])
+    return agent, env
+
+
+@pytest.mark.parametrize("method", ["fffb", "actor-critic", "lstm"])
+def test_the_policy_of_a_finished_run_acts_as_the_trained_agent(tmp_path, method):
+    # a seed's first two episodes do not depend on how many follow: the 2-episode run's final
+    # policy is the 3-episode run's agent after two episodes (its checkpoint there)
+    longer = RunSpec(method=method, seed=0, episodes=3, checkpoint_every=1, **SHORT)
+    train_run(longer, tmp_path / "long", stop_after=2)
+    agent, env = _trained_agent(longer, tmp_path / "long" / CHECKPOINT)
+    done = RunSpec(method=method, seed=0, episodes=2, **SHORT)
+    train_run(done, tmp_path / "run")
+    assert (tmp_path / "run" / store.POLICY).exists() and store.is_done(tmp_path / "run")
+    assert (tmp_path / "run" / store.POLICY).stat().st_size < 3_000_000
+
+    loaded, info = policy.load(tmp_path / "run")
+    assert info["info"] == {"run_id": done.run_id, "method": method, "task": "cartpole-bullet",
+                            "episodes_trained": 2}  # fmt: skip
+    assert type(loaded) is type(agent)
+    for mode in methods.modes(method):
+        agent.reset(), loaded.reset()
+        obs, _ = env.reset(seed=5)
+        for _ in range(30):
+            want = agent.act(obs, mode=mode, deterministic=True)
+            got = loaded.act(obs, mode=mode, deterministic=True)
+            assert np.array_equal(want, got), mode
+            obs, _, term, trunc, _ = env.step(want)
+            if term or trunc:
+                obs, _ = env.reset(seed=6)
+
+
+def test_a_run_without_a_policy_says_why(tmp_path):
+    with pytest.raises(policy.PolicyError, match="only once it has finished"):
+        policy.load(tmp_path)
+    with pytest.raises(policy.PolicyError, match="no such file"):
+        policy.load(tmp_path / "policy.pt")
+
+
+def test_a_policy_file_names_only_the_suites_classes(tmp_path):
+    spec = RunSpec(method="fffb", seed=1, episodes=1, **SHORT)
+    train_run(spec, tmp_path / "run")
+    contents = torch.load(tmp_path / "run" / store.POLICY, weights_only=True)
+    assert "opt.exp_avg" not in contents["state"] and set(contents["state"]) >= {"flat"}
+    contents["agent_class"] = "os:system"
+    policy.save(tmp_path / "bad", contents)
+    with pytest.raises(policy.PolicyError, match="classes of"):
+        policy.load(tmp_path / "bad")
+    contents["format"] = 99
+    policy.save(tmp_path / "bad", contents)
+    with pytest.raises(policy.PolicyError, match="format 99"):
+        policy.load(tmp_path / "bad")
