@@ -297,6 +297,60 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+POLICIES = ("composed", "fb", "ff")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from protocols import evaluate, failures
+
+    target = Path(args.target)
+    if not target.is_dir():
+        raise UsageError(f"no such run or results directory: {target}")
+    try:
+        chosen = [evaluate.parse_failure(f) for f in args.failure]
+        chosen += [f for s in args.sweep for f in evaluate.parse_sweep(s)]
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if not chosen:
+        raise UsageError("nothing to evaluate under: give --failure and/or --sweep")
+    if len({f.name for f in chosen}) != len(chosen):
+        raise UsageError("a failure is given twice")
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    bad = [p for p in policies if p not in POLICIES]
+    if bad or not policies:
+        raise UsageError(f"--policies: {', '.join(bad) or 'none'}; valid: {', '.join(POLICIES)}")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    _import_store_plugins(target if (target / "protocol.json").exists() else target.parent)
+    ready, skipped = evaluate.runs_with_policies(target)
+    for run, why in skipped:
+        print(f"skipped {run}: {why}")
+    if not ready:
+        raise UsageError(f"{target} holds no finished run with a {evaluate.store.POLICY}")
+    for task in {json.loads((r / "spec.json").read_text())["run"]["task"] for r in ready}:
+        for f in chosen:  # every spec checked against every task before any episode
+            try:
+                failures.validate(f.spec, task)
+            except ValueError as err:
+                raise UsageError(f"{f.name} on {task}: {err}") from None
+    print(f"evaluating {len(ready)} runs x {len(chosen)} failures x {args.episodes} episodes "
+          f"per policy ({', '.join(policies)}); results in each run's "
+          f"{evaluate.EVALS_EXTRA}")  # fmt: skip
+    start = time.perf_counter()
+    for i, run in enumerate(ready, 1):
+        rows = evaluate.evaluate_run(run, chosen, policies, args.episodes, args.seed)
+        means = rows.groupby("policy", sort=False)["score"].mean() if len(rows) else {}
+        elapsed = time.perf_counter() - start
+        eta = elapsed / i * (len(ready) - i)
+        print(f"[{i}/{len(ready)}] {run.name}: " + ", ".join(
+            f"{p} {m:.1f}" for p, m in dict(means).items()) + f" (mean over failures); "
+            f"ETA {eta:.0f} s", flush=True)  # fmt: skip
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     import reports
 
@@ -424,6 +478,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", action="store_true",
                    help="copy each run's trained policy.pt too (~1 MB a run)")  # fmt: skip
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser(
+        "eval",
+        help="evaluate finished runs' trained policies under any failures (evals-extra.parquet)",
+        description="Evaluate the trained policies (policy.pt) of a finished run, or of every "
+        "finished run of a store, under failures the protocol did not list. Each policy meets "
+        "the same failure traces (paired reset seeds); results go to each run's "
+        "evals-extra.parquet, apart from the protocol's evaluations, and the report shows them.",
+    )
+    p.add_argument("target", help="a run directory or a results store")
+    p.add_argument(
+        "--failure",
+        action="append",
+        default=[],
+        metavar="PRESET_OR_JSON",
+        help="a preset of the run's task (fffb failures) or a JSON spec, e.g. "
+        """'{"mode": "delay", "steps": 5}'; repeatable""",
+    )
+    p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="MODE:PARAM=V1,V2,...",
+        help="a severity sweep, e.g. delay:steps=0,1,2,3,5,8 or packet_loss:p=0,0.1,0.3,0.5 "
+        "(fixed parameters as :NAME=VALUE); repeatable",
+    )
+    p.add_argument(
+        "--policies",
+        default="composed,fb,ff",
+        help="comma-separated (default: composed,fb,ff; those the method has)",
+    )
+    p.add_argument("--episodes", type=int, default=5, help="episodes per policy and failure")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="base of the paired reset seeds (default: each run's own seed, as its protocol "
+        "evaluations)",
+    )
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("status", help="show done / incomplete / failed runs of a results dir")
     p.add_argument("dir")

@@ -20,7 +20,7 @@ import platform
 import subprocess
 import tempfile
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,7 @@ __all__ = [
 SPEC = "spec.json"
 EPISODES = "episodes.parquet"
 EVALS = "evals.parquet"
+EVALS_EXTRA = "evals-extra.parquet"  # evaluations after training (protocols.evaluate)
 DONE = "done"
 ERROR = "error.json"
 POLICY = "policy.pt"  # a finished run's trained policy (protocols.policy)
@@ -211,7 +212,8 @@ def provenance() -> dict[str, Any]:
 
 def export_finished(source: Path, dest: Path, *, policies: bool = False) -> list[Path]:
     """Copy the finished (``done``) runs of a protocol's store ``source`` to ``dest``, with their
-    ``spec.json``, ``episodes.parquet``, ``evals.parquet`` and ``done`` (no checkpoint, no
+    ``spec.json``, ``episodes.parquet``, ``evals.parquet``, ``evals-extra.parquet`` (``fffb
+    eval``) and ``done`` (no checkpoint, no
     temporary file), and the store's ``protocol.json``: results to commit, from which reports
     rebuild, and which a later sweep into ``dest`` skips as done. ``policies``: their
     ``policy.pt`` too (~1 MB a run). Returns the runs copied."""
@@ -224,7 +226,7 @@ def export_finished(source: Path, dest: Path, *, policies: bool = False) -> list
             continue
         target = dest / run_dir.relative_to(source)
         target.mkdir(parents=True, exist_ok=True)
-        for name in (SPEC, EPISODES, EVALS, DONE, *([POLICY] if policies else [])):
+        for name in (SPEC, EPISODES, EVALS, EVALS_EXTRA, DONE, *([POLICY] if policies else [])):
             if (run_dir / name).exists():
                 shutil.copy2(run_dir / name, target / name)
         copied.append(target)
@@ -244,13 +246,15 @@ class Results:
     """A results store as tidy frames.
 
     ``runs``: one row per run (``run_id``, ``path``, ``status`` in done / incomplete / failed, and
-    the flat run spec: ``task``, ``method``, ``seed``, ...); ``episodes`` and ``evals``: the rows
-    of every run's parquet files with ``run_id`` and the run's spec columns joined on.
+    the flat run spec: ``task``, ``method``, ``seed``, ...); ``episodes``, ``evals`` and
+    ``evals_extra`` (``fffb eval``'s): the rows of every run's parquet files with ``run_id`` and
+    the run's spec columns joined on.
     """
 
     runs: pd.DataFrame
     episodes: pd.DataFrame
     evals: pd.DataFrame
+    evals_extra: pd.DataFrame = field(default_factory=pd.DataFrame)
 
 
 def run_status(run_dir: Path) -> str:
@@ -264,7 +268,7 @@ def run_status(run_dir: Path) -> str:
 
 def load(results_dir: Path, *, include_incomplete: bool = True) -> Results:
     """Load a results store (a protocol's directory, or a parent of several) as tidy frames."""
-    rows, episodes, evals = [], [], []
+    rows, episodes, evals, extra = [], [], [], []
     for run_dir in iter_runs(results_dir):
         spec = json.loads((run_dir / SPEC).read_text())
         run = spec.get("run", spec)
@@ -280,7 +284,7 @@ def load(results_dir: Path, *, include_incomplete: bool = True) -> Results:
             "method": run.get("method"),
             "seed": run.get("seed"),
         }
-        for name, out in ((EPISODES, episodes), (EVALS, evals)):
+        for name, out in ((EPISODES, episodes), (EVALS, evals), (EVALS_EXTRA, extra)):
             file = run_dir / name
             if file.exists():
                 frame = pd.read_parquet(file)
@@ -289,4 +293,5 @@ def load(results_dir: Path, *, include_incomplete: bool = True) -> Results:
         runs=pd.DataFrame(rows),
         episodes=pd.concat(episodes, ignore_index=True) if episodes else pd.DataFrame(),
         evals=pd.concat(evals, ignore_index=True) if evals else pd.DataFrame(),
+        evals_extra=pd.concat(extra, ignore_index=True) if extra else pd.DataFrame(),
     )

@@ -441,6 +441,33 @@ def _provenance(w: _Writer, s: Section) -> None:
         )
 
 
+def _extra(w: _Writer, s: Section) -> None:
+    """``fffb eval``'s evaluations of the trained policies (only when a store has them)."""
+    table = tables.extra_table(s)
+    if not len(table):
+        return
+    w.add(
+        Heading("Trained policies under further failures (fffb eval)", 3),
+        Text(
+            "Evaluations made after training with `fffb eval`, apart from the protocol's own "
+            "(each run's evals-extra.parquet): deterministic episodes of each trained policy, "
+            "every policy on the same reset seeds and failure traces. Per run, the mean over its "
+            "episodes; here the mean over runs and its standard deviation."
+        ),
+    )
+    w.table(table, "extra-evals", "mean score over runs per policy and failure")
+    extra = s.evals_extra
+    for (task, method, sweep), _ in extra[extra["sweep"] != ""].groupby(
+        ["task", "method", "sweep"], sort=False
+    ):
+        w.figure(
+            figures.extra_sweep(extra, task, method, sweep),
+            f"{task}-{method}-{sweep.replace(':', '-')}-sweep",
+            f"{task} / {method}: score over {sweep} for each trained policy; a thin line per "
+            "run, the thick line their mean.",
+        )
+
+
 def _section(out_dir: Path, s: Section, reps: int, seed: int, many: bool):
     w = _Writer(out_dir, s.name)
     w.add(Heading(f"Protocol {s.name}" if many or s.protocol else f"Results {s.name}", 2))
@@ -452,6 +479,7 @@ def _section(out_dir: Path, s: Section, reps: int, seed: int, many: bool):
     _split(w, s)
     _ablation(w, s, reps, seed)
     _robustness(w, s)
+    _extra(w, s)
     w.add(Heading("Runs, one by one", 3))
     w.table(tables.runs_table(s), "runs")
     _provenance(w, s)

@@ -57,6 +57,9 @@ class Section:
     #: training episodes saved so far by runs not done (at their last checkpoint), for the
     #: report's progress figure only
     unfinished: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)
+    #: evaluations of done runs' trained policies after training (``fffb eval``), never mixed
+    #: into ``evals``
+    evals_extra: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)
 
     @property
     def done(self) -> pd.DataFrame:
@@ -192,6 +195,9 @@ def load_section(path: Path) -> Section:
         episodes = episodes[episodes["run_id"].isin(done_ids)].reset_index(drop=True)
     if not evals.empty:
         evals = evals[evals["run_id"].isin(done_ids)].reset_index(drop=True)
+    extra = results.evals_extra
+    if not extra.empty:
+        extra = extra[extra["run_id"].isin(done_ids)].reset_index(drop=True)
     name = (protocol or {}).get("name") or path.name
     return Section(
         name=name,
@@ -204,4 +210,5 @@ def load_section(path: Path) -> Section:
         specs=specs,
         notes=notes,
         unfinished=unfinished,
+        evals_extra=extra,
     )

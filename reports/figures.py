@@ -260,3 +260,29 @@ def severity(table: pd.DataFrame, task: str) -> Figure | None:
         ax.legend(fontsize="small")
     fig.suptitle(f"{task}: robustness over failure severity", wrap=True)
     return fig
+
+
+@_styled
+def extra_sweep(extra: pd.DataFrame, task: str, method: str, sweep: str) -> Figure | None:
+    """``fffb eval --sweep``: each run's mean score per policy over the swept severity (a thin
+    line per run and policy), the mean over runs (thick)."""
+    rows = extra[(extra["task"] == task) & (extra["method"] == method) & (extra["sweep"] == sweep)]
+    if rows.empty:
+        return None
+    fig = _figure(1, width=6.0, height=3.8)
+    ax = fig.axes[0]
+    per_run = rows.groupby(["policy", "run_id", "severity"], sort=False)["score"].mean()
+    for policy in dict.fromkeys(rows["policy"]):
+        color = POLICY_COLORS.get(policy, "grey")
+        curves = per_run.loc[policy].unstack("severity").sort_index(axis=1)
+        x = curves.columns.to_numpy(float)
+        for _, curve in curves.iterrows():
+            ax.plot(x, curve.to_numpy(float), color=color, lw=0.7, alpha=0.35)
+        ax.plot(x, curves.mean(axis=0).to_numpy(float), color=color, lw=2.2, marker="o",
+                label=f"{policy} (mean of {len(curves)} runs)")  # fmt: skip
+    mode, _, param = sweep.partition(":")
+    ax.set_xlabel(f"{param} ({mode})")
+    ax.set_ylabel("score (mean over episodes)")
+    ax.set_title(f"{task} / {method}: trained policies over {sweep}", wrap=True)
+    ax.legend(fontsize="small")
+    return fig

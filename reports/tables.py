@@ -309,3 +309,32 @@ def severity_table(section: Section, robustness: pd.DataFrame) -> pd.DataFrame:
         ignore_index=True,
         key=order_key,
     )
+
+
+def extra_table(section: Section) -> pd.DataFrame:
+    """``fffb eval``'s evaluations of trained policies: per task, method, policy and failure,
+    the runs evaluated, the mean over runs of each run's mean score, its standard deviation over
+    runs, and the episodes per run."""
+    cols = [*_KEY, "policy", "failure", "sweep", "severity", "runs", "episodes_per_run",
+            "mean_score", "sd_over_runs"]  # fmt: skip
+    extra = section.evals_extra
+    if extra.empty:
+        return pd.DataFrame(columns=cols)
+    per_run = (
+        extra.groupby([*_KEY, "policy", "failure", "sweep", "severity", "run_id"], sort=False,
+                      dropna=False)["score"].agg(["mean", "size"]).reset_index()
+    )  # fmt: skip
+    names = [*_KEY, "policy", "failure", "sweep", "severity"]
+    rows = []
+    for key, g in per_run.groupby(names, sort=False, dropna=False):
+        means = g["mean"]
+        rows.append(
+            {
+                **dict(zip(names, key, strict=True)),
+                "runs": len(g),
+                "episodes_per_run": int(g["size"].median()),
+                "mean_score": float(means.mean()),
+                "sd_over_runs": float(means.std(ddof=1)) if len(g) > 1 else np.nan,
+            }
+        )
+    return pd.DataFrame(rows, columns=cols)

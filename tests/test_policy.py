@@ -70,3 +70,73 @@ def test_a_policy_file_names_only_the_suites_classes(tmp_path):
     policy.save(tmp_path / "bad", contents)
     with pytest.raises(policy.PolicyError, match="format 99"):
         policy.load(tmp_path / "bad")
+
+
+# ---------------------------------------------------------------- fffb eval
+def _cli(*args):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, "-m", "fffb.cli", *args], capture_output=True,
+                          text=True, timeout=600, cwd=root)  # fmt: skip
+
+
+def test_fffb_eval_repeats_the_final_evaluation_and_keeps_its_rows_apart(tmp_path):
+    import pandas as pd
+
+    schedule = {"every": 0, "episodes": 2, "policies": ["composed", "fb", "ff"],
+                "failures": [{"name": "none", "spec": []},
+                             {"name": "delay-3", "spec": [{"mode": "delay", "steps": 3}]}]}  # fmt: skip
+    spec = RunSpec(method="fffb", seed=2, episodes=2, eval=schedule, **SHORT)
+    run = tmp_path / "store" / spec.run_id
+    train_run(spec, run)
+    before = (run / store.EVALS).read_bytes()
+
+    out = _cli("eval", str(run), "--failure", "none", "--failure", "delay-3", "--episodes", "2",
+               "--sweep", "packet_loss:p=0,0.5")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "[1/1]" in out.stdout
+    assert (run / store.EVALS).read_bytes() == before  # the protocol's evaluations untouched
+    extra = pd.read_parquet(run / store.EVALS_EXTRA)
+    final = pd.read_parquet(run / store.EVALS)
+    cols = ["policy", "failure", "eval_seed", "score", "steps"]
+    same = extra[extra["failure"].isin(["none", "delay-3"])][cols]
+    key = ["policy", "failure", "eval_seed"]
+    pd.testing.assert_frame_equal(  # the trained agent, on the same traces
+        same.sort_values(key).reset_index(drop=True),
+        final[cols].sort_values(key).reset_index(drop=True),
+    )
+    sweep = extra[extra["sweep"] == "packet_loss:p"]
+    assert sorted(sweep["failure"].unique()) == ["packet_loss:p=0", "packet_loss:p=0.5"]
+    assert sorted(sweep["severity"].unique()) == [0.0, 0.5]
+    assert len(sweep) == 2 * 3 * 2  # values x policies x episodes
+
+    again = _cli("eval", str(run.parent), "--failure", "none", "--episodes", "2")
+    assert again.returncode == 0, again.stderr
+    assert len(pd.read_parquet(run / store.EVALS_EXTRA)) == len(extra)  # replaced, not added
+
+    import reports
+
+    reports.build(run.parent, tmp_path / "report", reps=50)
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "Trained policies under further failures (fffb eval)" in md
+    assert list((tmp_path / "report").glob("figures/*packet_loss-p-sweep.png"))
+
+
+def test_fffb_eval_names_what_is_wrong(tmp_path):
+    spec = RunSpec(method="fffb", seed=0, episodes=1, **SHORT)
+    run = tmp_path / spec.run_id
+    train_run(spec, run)
+    out = _cli("eval", str(run), "--failure", "delay-99")
+    assert out.returncode == 2 and "delay-99" in out.stderr and "delay-3" in out.stderr
+    out = _cli("eval", str(run), "--sweep", "delay:steps=a,b")
+    assert out.returncode == 2 and "not a number" in out.stderr
+    out = _cli("eval", str(run), "--failure", "none", "--policies", "fb,xx")
+    assert out.returncode == 2 and "valid: composed, fb, ff" in out.stderr
+    out = _cli("eval", str(run))
+    assert out.returncode == 2 and "--failure" in out.stderr
+    (run / store.POLICY).unlink()
+    out = _cli("eval", str(run), "--failure", "none")
+    assert out.returncode == 2 and "no policy.pt" in out.stdout
