@@ -351,6 +351,32 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_render(args: argparse.Namespace) -> int:
+    from protocols import evaluate, policy, render
+
+    run = Path(args.run)
+    if not (run / "spec.json").exists():
+        raise UsageError(f"{run} is not a run directory (no spec.json)")
+    if args.every < 1:
+        raise UsageError(f"--every must be >= 1, got {args.every}")
+    out = Path(args.out)
+    if out.suffix not in (".gif", ".mp4"):
+        raise UsageError(f"--out must end in .gif or .mp4, got {out.name!r}")
+    _check_writable(out.parent, "--out")
+    _import_store_plugins(run.parent)
+    failure = evaluate.parse_failure(args.failure)
+    try:
+        r = render.rollout(run, args.policy, failure.spec, seed=args.seed, every=args.every,
+                           name=failure.name)  # fmt: skip
+        render.write_video(r, out, fps=args.fps)
+    except (policy.PolicyError, ValueError) as err:
+        raise UsageError(str(err)) from None
+    active = sum(r.active)
+    print(f"{out}: {len(r.frames)} frames of {r.steps} steps, score {r.score:.1f}, failure "
+          f"active on {active} steps")  # fmt: skip
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     import reports
 
@@ -518,6 +544,17 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluations)",
     )
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("render", help="render one episode of a finished run's trained policy")
+    p.add_argument("run", help="a finished run's directory (holding policy.pt)")
+    p.add_argument("--policy", default="composed", choices=POLICIES)
+    p.add_argument("--failure", default="none", help="a preset or a JSON spec (default: none)")
+    p.add_argument("--out", required=True, help="FILE.gif or FILE.mp4")
+    p.add_argument("--seed", type=int, default=None,
+                   help="reset seed (default: the run's first evaluation episode's)")  # fmt: skip
+    p.add_argument("--every", type=int, default=2, help="a frame every N steps (default: 2)")
+    p.add_argument("--fps", type=int, default=25)
+    p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("status", help="show done / incomplete / failed runs of a results dir")
     p.add_argument("dir")

@@ -416,6 +416,7 @@ class BatchedFFFB:
         fb = parts.student_t("fb", s)
         ff = parts.student_t("ff", parts.features(self.ha))
         w = self._ratio(fb, ff)[0]  # [N, 1]
+        self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it
         mixture = mode == "composed" and self.cfg.composition != "sum"
         y_fb, y_ff = torch.zeros(shape), torch.zeros(shape)
         u = torch.full((n,), 0.5, dtype=torch.float64)
@@ -968,6 +969,8 @@ class FFFBAgent(Agent):
                                                          core.temperature)  # fmt: skip
         self.target = core.target
 
+    #: the mixture ratio w of the last act() (the composed policy's share of pi_FB)
+    last_w = property(lambda self: float(self.core.last_w[0]))
     hs = property(lambda self: self.core.hs[0])
     ha = property(lambda self: self.core.ha[0])
     gen = property(lambda self: self.core.gens[0])

@@ -14,8 +14,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
+from protocols import store
 from reports import _rliable, claims, figures, tables
 from reports.data import Section, find_sections, load_section
 from reports.render import Code, Heading, Image, Table, Text, fmt, html, markdown
@@ -468,6 +470,74 @@ def _extra(w: _Writer, s: Section) -> None:
         )
 
 
+#: frames per policy in the report's strips, chosen evenly among those taken every
+#: ``STRIP_EVERY`` steps (one pass over the episode)
+STRIP_FRAMES, STRIP_EVERY = 6, 10
+
+
+def _watched_run(s: Section) -> pd.Series | None:
+    """The run the report watches: the lowest-seed successful done run with a policy.pt, of
+    fffb where there is one."""
+    done = s.done
+    if not len(done) or "path" not in done:
+        return None
+    has = done[[(Path(p) / store.POLICY).exists() for p in done["path"]]]
+    if not len(has):
+        return None
+    has = has.assign(_fffb=has["method"] != "fffb", _ok=~has["success"].fillna(False).astype(bool))
+    return has.sort_values(["_fffb", "_ok", "seed"]).iloc[0]
+
+
+def _watch(w: _Writer, s: Section) -> None:
+    """Frames of one run's trained policies under the protocol's failures (and the snake's head
+    path), when the store keeps policies (``policy.pt``)."""
+    from protocols import policy, render
+
+    run = _watched_run(s)
+    if run is None:
+        return
+    failures = s.eval_failures() or {"none": []}
+    agent, _ = policy.load(run["path"])
+    w.add(
+        Heading("Watching the trained policies", 3),
+        Text(
+            f"Run seed {run['seed']} of {run['task']} / {run['method']} "
+            f"({'successful' if run['success'] is True else 'unsuccessful'}), its trained policies "
+            "acting deterministically from the first evaluation episode's initial state, under "
+            f"each failure of the protocol; {STRIP_FRAMES} frames spread over each episode, a red "
+            "border while the failure is active. `fffb render` writes the whole episode."
+        ),
+    )
+    for name, spec in failures.items():
+        strips, rollouts = {}, {}
+        for mode in [m for m in ("composed", "fb", "ff") if m in agent.modes]:
+            r = render.rollout(run["path"], mode, spec, agent=agent, every=STRIP_EVERY, name=name)
+            keep = np.unique(np.linspace(0, len(r.frames) - 1, STRIP_FRAMES).round().astype(int))
+            r.frames = [r.frames[i] for i in keep] if r.frames else []
+            r.frame_steps = [r.frame_steps[i] for i in keep] if r.frame_steps else []
+            if r.frames:
+                strips[f"{mode}: score {r.score:.1f}"] = render.strip(r)
+            rollouts[mode] = r
+        if strips:
+            title = f"{run['task']} / {run['method']} seed {run['seed']}: failure {name}"
+            w.figure(
+                figures.frame_strips(strips, title),
+                f"{run['task']}-{run['method']}-watch-{name}",
+                f"the trained policies under failure {name}",
+            )
+        if rollouts and all(r.head_xy for r in rollouts.values()):
+            region = next((tuple(layer["region"][1:]) for layer in spec
+                           if layer.get("region")), None)  # fmt: skip
+            title = f"{run['task']} seed {run['seed']}: the head's path under {name}"
+            w.figure(
+                figures.snake_paths(rollouts, region, title),
+                f"{run['task']}-{run['method']}-paths-{name}",
+                f"left: the true head path of each policy under {name} (score in brackets), the "
+                "band where the marker is occluded shaded; right: the joints' mean stiffness (the "
+                "actuators' state, after their lag), the failure's active steps shaded.",
+            )
+
+
 def _section(out_dir: Path, s: Section, reps: int, seed: int, many: bool):
     w = _Writer(out_dir, s.name)
     w.add(Heading(f"Protocol {s.name}" if many or s.protocol else f"Results {s.name}", 2))
@@ -480,6 +550,7 @@ def _section(out_dir: Path, s: Section, reps: int, seed: int, many: bool):
     _ablation(w, s, reps, seed)
     _robustness(w, s)
     _extra(w, s)
+    _watch(w, s)
     w.add(Heading("Runs, one by one", 3))
     w.table(tables.runs_table(s), "runs")
     _provenance(w, s)

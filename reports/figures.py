@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -286,3 +287,56 @@ def extra_sweep(extra: pd.DataFrame, task: str, method: str, sweep: str) -> Figu
     ax.set_title(f"{task} / {method}: trained policies over {sweep}", wrap=True)
     ax.legend(fontsize="small")
     return fig
+
+
+@_styled
+def frame_strips(strips: dict[str, np.ndarray], title: str) -> Figure:
+    """One row per policy: its annotated frames side by side (``protocols.render.strip``)."""
+    width = max(s.shape[1] for s in strips.values())
+    height = sum(s.shape[0] for s in strips.values())
+    size = (min(14.0, width / 90), min(14.0, height / 90) + 0.4)
+    fig = Figure(figsize=size, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(strips), 1, squeeze=False)[:, 0]
+    for ax, (policy, img) in zip(axes, strips.items(), strict=True):
+        ax.imshow(img)
+        ax.set_axis_off()
+        ax.set_title(policy, fontsize="small", loc="left")
+    fig.suptitle(title, wrap=True)
+    return fig
+
+
+@_styled
+def snake_paths(rollouts: dict[str, Any], region: tuple[float, float] | None,
+                title: str) -> Figure:  # fmt: skip
+    """The snake's true head path on the floor per policy (the paper's Fig. 8 picture), the
+    occluded band of x shaded; right: each policy's joint stiffness (mean over the joints) over
+    the episode, the failure's active steps shaded."""
+    fig = _figure(2, width=5.5, height=3.6)
+    ax_p, ax_k = fig.axes
+    for policy, r in rollouts.items():
+        xy = np.asarray(r.head_xy)
+        color = POLICY_COLORS.get(policy, "grey")
+        ax_p.plot(xy[:, 0], xy[:, 1], color=color, lw=1.5, label=f"{policy} ({r.score:.1f})")
+        k = np.asarray(r.stiffness)
+        ax_k.plot(np.arange(len(k)), k.mean(axis=1), color=color, lw=1.2, label=policy)
+        active = np.asarray(r.active, dtype=bool)
+        for start, stop in _runs_of(active):
+            ax_k.axvspan(start, stop, color=color, alpha=0.08, lw=0)
+    if region is not None:
+        ax_p.axvspan(*region, color="red", alpha=0.12, lw=0, label="marker occluded")
+    ax_p.set_xlabel("x (m)")
+    ax_p.set_ylabel("y (m)")
+    ax_p.set_aspect("equal", adjustable="datalim")
+    ax_p.legend(fontsize="small")
+    ax_k.set_xlabel("step")
+    ax_k.set_ylabel("joint stiffness k (mean over joints)")
+    ax_k.legend(fontsize="small")
+    fig.suptitle(title, wrap=True)
+    return fig
+
+
+def _runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The [start, stop) step ranges where ``mask`` is True."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
+    return list(zip(edges[::2], edges[1::2], strict=True))

@@ -114,7 +114,7 @@ class SnakeEnv(gym.Env):
     >>> env.close()
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(
         self,
@@ -147,7 +147,11 @@ class SnakeEnv(gym.Env):
         goal_x: float = 3.0,  # m
         field_half_width: float = 1.0,  # m
         back_margin: float = 0.5,  # m behind the start
+        render_mode: str | None = None,
     ):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps!r}")
         if physics_substeps < 1:
@@ -354,6 +358,42 @@ class SnakeEnv(gym.Env):
             "head_xy": np.array(self._head),
             "stiffness": self._k.copy(),
         }
+
+    #: the top view's scale (pixels per metre) and the field it shows (x from, x to, half width)
+    RENDER_SCALE, RENDER_FIELD = 100, (-1.0, 3.5, 1.2)
+
+    def render(self) -> np.ndarray | None:
+        """A top view of the field (``render_mode="rgb_array"``): the segments, head in red, the
+        goal line, the field's side bounds. Drawn from the bodies' positions (the planar model
+        has no visual meshes), so it needs no OpenGL."""
+        if self.render_mode != "rgb_array" or self._client is None:
+            return None
+        from PIL import Image, ImageDraw
+
+        x0, x1, half = self.RENDER_FIELD
+        k = self.RENDER_SCALE
+        size = (int((x1 - x0) * k), int(2 * half * k))
+
+        def px(x: float, y: float) -> tuple[float, float]:
+            return (x - x0) * k, (half - y) * k
+
+        img = Image.new("RGB", size, (245, 245, 240))
+        draw = ImageDraw.Draw(img)
+        w = self.field_half_width
+        draw.rectangle([px(-self.back_margin, w), px(x1, -w)], outline=(150, 150, 150), width=2)
+        draw.line([px(self.goal_x, w), px(self.goal_x, -w)], fill=(40, 160, 40), width=3)
+        c = self._client
+        points = [c.getBasePositionAndOrientation(self._body)[0][:2]]
+        points += [s[0][:2] for s in c.getLinkStates(self._body, self._links)]
+        draw.line([px(*p) for p in points], fill=(60, 60, 60), width=max(2, int(0.05 * k)))
+        for p in points[:-1]:
+            r = 0.02 * k
+            q = px(*p)
+            draw.ellipse([q[0] - r, q[1] - r, q[0] + r, q[1] + r], fill=(90, 90, 90))
+        hx, hy = px(*self._head)
+        r = 0.03 * k
+        draw.ellipse([hx - r, hy - r, hx + r, hy + r], fill=(210, 40, 40))
+        return np.asarray(img)
 
     def close(self) -> None:
         if self._client is not None:

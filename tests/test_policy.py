@@ -140,3 +140,58 @@ def test_fffb_eval_names_what_is_wrong(tmp_path):
     (run / store.POLICY).unlink()
     out = _cli("eval", str(run), "--failure", "none")
     assert out.returncode == 2 and "no policy.pt" in out.stdout
+
+
+# ---------------------------------------------------------------- fffb render
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_fffb_render_writes_an_annotated_clip(tmp_path, suffix):
+    import imageio.v2 as imageio
+
+    spec = RunSpec(method="fffb", seed=0, episodes=1, **SHORT)
+    run = tmp_path / spec.run_id
+    train_run(spec, run)
+    out = _cli("render", str(run), "--policy", "ff", "--failure", "occlusion-x", "--every", "1",
+               "--out", str(tmp_path / f"clip{suffix}"))  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    frames = imageio.mimread(tmp_path / f"clip{suffix}")
+    assert len(frames) == int(out.stdout.split(": ")[1].split()[0]) >= 5
+    assert frames[0].std() > 5  # not blank
+
+
+def test_a_rollout_marks_the_failure_and_reads_w(tmp_path):
+    from protocols import render
+
+    spec = RunSpec(method="fffb", seed=0, episodes=1, **SHORT)
+    run = tmp_path / spec.run_id
+    train_run(spec, run)
+    clean = render.rollout(run, "composed", "none", at=[0, 3])
+    assert clean.frame_steps == [0, 3] and not any(clean.active)
+    assert all(0.0 <= w <= 1.0 for w in clean.w) and len(clean.w) == clean.steps
+    always = render.rollout(run, "fb", {"mode": "occlusion", "dims": ["x"], "fill": "constant",
+                                        "value": 0.5}, at=[1])  # fmt: skip
+    assert all(always.active)
+    marked = render.annotate(always.frames[0], "x", True)
+    assert tuple(marked[30, 1]) == (220, 0, 0)  # the border
+    assert tuple(render.annotate(clean.frames[0], "x", False)[30, 1]) != (220, 0, 0)
+    with pytest.raises(ValueError, match="has no policy"):
+        render.rollout(run, "lstm", "none")
+
+
+# ---------------------------------------------------------------- the report watches a run
+@pytest.mark.parametrize(("task", "failure"), [("cartpole-bullet", "occlusion-x"),
+                                               ("snake", "marker-occlusion")])  # fmt: skip
+def test_the_report_shows_frames_of_a_run_that_kept_its_policy(tmp_path, task, failure):
+    import reports
+    from protocols.failures import validate
+
+    schedule = {"every": 0, "episodes": 1, "policies": ["composed", "fb", "ff"],
+                "failures": [{"name": failure, "spec": validate(failure, task)}]}  # fmt: skip
+    spec = RunSpec(method="fffb", seed=0, episodes=1, eval=schedule, task=task,
+                   max_episode_steps=25)  # fmt: skip
+    train_run(spec, tmp_path / "store" / spec.run_id)
+    reports.build(tmp_path / "store", tmp_path / "report", reps=20)
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "Watching the trained policies" in md
+    assert list((tmp_path / "report").glob(f"figures/*watch-{failure}.png"))
+    paths = list((tmp_path / "report").glob(f"figures/*paths-{failure}.png"))
+    assert bool(paths) == (task == "snake")  # the head's path: the snake's picture
