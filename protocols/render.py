@@ -45,9 +45,18 @@ class Rollout:
     frame_steps: list[int] = field(default_factory=list)
 
 
-def rollout(run_dir: Path, mode: str = "composed", failure: Any = "none", *,
-            seed: int | None = None, frames: bool = True, every: int = 1,
-            at: list[int] | None = None, agent=None, name: str | None = None) -> Rollout:  # fmt: skip
+def rollout(
+    run_dir: Path,
+    mode: str = "composed",
+    failure: Any = "none",
+    *,
+    seed: int | None = None,
+    frames: bool = True,
+    every: int = 1,
+    at: list[int] | None = None,
+    agent=None,
+    name: str | None = None,
+) -> Rollout:
     """One deterministic episode of ``run_dir``'s trained policy ``mode`` under ``failure`` (a
     preset name or a spec), from the reset seed of the run's first evaluation episode (or
     ``seed``). Frames are taken every ``every`` steps, or at the steps ``at`` only; ``name``

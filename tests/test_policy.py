@@ -86,9 +86,9 @@ def _cli(*args):
 def test_fffb_eval_repeats_the_final_evaluation_and_keeps_its_rows_apart(tmp_path):
     import pandas as pd
 
+    delay = {"name": "delay-3", "spec": [{"mode": "delay", "steps": 3}]}
     schedule = {"every": 0, "episodes": 2, "policies": ["composed", "fb", "ff"],
-                "failures": [{"name": "none", "spec": []},
-                             {"name": "delay-3", "spec": [{"mode": "delay", "steps": 3}]}]}  # fmt: skip
+                "failures": [{"name": "none", "spec": []}, delay]}  # fmt: skip
     spec = RunSpec(method="fffb", seed=2, episodes=2, eval=schedule, **SHORT)
     run = tmp_path / "store" / spec.run_id
     train_run(spec, run)
