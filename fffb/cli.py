@@ -284,9 +284,44 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_policy(args: argparse.Namespace) -> int:
+    from fffb import export
+    from protocols import policy
+
+    if args.dest is not None or args.policies:
+        raise UsageError("--policy exports one run's policy: give RUN --policy P --out FILE only")
+    if not args.out:
+        raise UsageError("--policy needs --out FILE")
+    _check_writable(Path(args.out).parent, "--out")
+    _import_store_plugins(Path(args.dir).parent)
+    try:
+        agent, info = policy.load(args.dir)
+    except policy.PolicyError as err:
+        raise UsageError(str(err)) from None
+    from fffb import FFFBAgent
+
+    if not isinstance(agent, FFFBAgent):
+        raise UsageError(
+            f"export covers the FB/FF method and its ablations; {info['info'].get('method')} is "
+            f"a {type(agent).__name__}"
+        )
+    try:
+        export.export(agent, args.policy, args.out, args.format)
+    except (RuntimeError, ValueError) as err:
+        raise UsageError(str(err)) from None
+    what = "the observation" if args.policy != "ff" else "nothing (call it with None)"
+    print(f"wrote {args.out}: {args.format} module of the {args.policy} policy; takes {what}, "
+          "returns the action; reset() at an episode start")  # fmt: skip
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from protocols import store
 
+    if args.policy is not None:
+        return _export_policy(args)
+    if args.dest is None:
+        raise UsageError("give DEST (a store copy) or --policy with --out (a policy export)")
     source = Path(args.dir)
     if not source.is_dir():
         raise UsageError(f"no such results directory: {source}")
@@ -497,10 +532,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser(
-        "export", help="copy a store's finished runs (no checkpoints), e.g. to reference-results/"
+        "export",
+        help="copy a store's finished runs (no checkpoints), e.g. to reference-results/; or, "
+        "with --policy, one run's trained policy as a TorchScript module",
+        description="fffb export STORE DEST [--policies]: copy a store's finished runs. "
+        "fffb export RUN --policy fb|ff|composed --out FILE [--format torchscript|onnx]: the "
+        "run's trained policy as a standalone module that keeps its ESN state inside.",
     )
-    p.add_argument("dir", help="a protocol's results directory")
-    p.add_argument("dest", help="where to copy them (e.g. reference-results/<protocol>)")
+    p.add_argument("dir", help="a protocol's results directory (or, with --policy, a run)")
+    p.add_argument("dest", nargs="?", help="where to copy them (e.g. reference-results/<name>)")
+    p.add_argument("--policy", choices=POLICIES, default=None,
+                   help="export this policy of the run DIR instead")  # fmt: skip
+    p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript")
+    p.add_argument("--out", default=None, help="the exported file (with --policy)")
     p.add_argument("--policies", action="store_true",
                    help="copy each run's trained policy.pt too (~1 MB a run)")  # fmt: skip
     p.set_defaults(func=cmd_export)
