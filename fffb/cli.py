@@ -360,11 +360,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
     _import_store_plugins(target if (target / "protocol.json").exists() else target.parent)
-    ready, skipped = evaluate.runs_with_policies(target)
+    ready, skipped = evaluate.runs_with_policies(target, policies)
     for run, why in skipped:
         print(f"skipped {run}: {why}")
     if not ready:
-        raise UsageError(f"{target} holds no finished run with a {evaluate.store.POLICY}")
+        raise UsageError(
+            f"{target} holds no finished run with a {evaluate.store.POLICY} and one of the "
+            f"policies {', '.join(policies)}" + (f" ({skipped[0][1]})" if len(skipped) == 1 else "")
+        )
     for task in {json.loads((r / "spec.json").read_text())["run"]["task"] for r in ready}:
         for f in chosen:  # every spec checked against every task before any episode
             try:

@@ -148,9 +148,11 @@ def evaluate_run(run_dir: Path, chosen: list[Failure], policies: list[str], epis
     return new
 
 
-def runs_with_policies(target: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
-    """The run directories under ``target`` (a run or a store) that can be evaluated, and the
-    others with the reason."""
+def runs_with_policies(
+    target: Path, policies: list[str] | None = None
+) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """The run directories under ``target`` (a run or a store) that can be evaluated (with one of
+    ``policies``, if given), and the others with the reason."""
     target = Path(target)
     runs = [target] if (target / store.SPEC).exists() else list(store.iter_runs(target))
     ready, skipped = [], []
@@ -159,6 +161,15 @@ def runs_with_policies(target: Path) -> tuple[list[Path], list[tuple[Path, str]]
             skipped.append((run, "not finished"))
         elif not (run / store.POLICY).exists():
             skipped.append((run, f"no {store.POLICY} (finished by an older version)"))
+        elif policies is not None and not set(policies) & set(_modes(run)):
+            skipped.append((run, f"its method has none of the policies {', '.join(policies)} "
+                                 f"(it has {', '.join(_modes(run))})"))  # fmt: skip
         else:
             ready.append(run)
     return ready, skipped
+
+
+def _modes(run_dir: Path) -> tuple[str, ...]:
+    """The act modes of a run's trained agent, read from its policy file's agent class."""
+    contents = policy_file.peek(run_dir)
+    return tuple(policy_file.agent_class(contents).modes)

@@ -24,7 +24,7 @@ import torch
 
 from protocols import store
 
-__all__ = ["FORMAT", "POLICY", "PolicyError", "load", "payload", "save"]
+__all__ = ["FORMAT", "POLICY", "PolicyError", "agent_class", "load", "payload", "peek", "save"]
 
 POLICY = store.POLICY
 FORMAT = 1
@@ -76,9 +76,7 @@ def _import(name: str) -> type:
     return obj
 
 
-def load(path: str | Path):
-    """The agent of a policy file (or of a run directory holding one), ready to act, and the
-    file's contents without the state: ``(agent, info)``."""
+def _file(path: Path) -> Path:
     path = Path(path)
     file = path / POLICY if path.is_dir() else path
     if not file.exists():
@@ -87,12 +85,30 @@ def load(path: str | Path):
             f"{where}: a run keeps its trained policy only once it has finished (runs finished "
             "by an older version of the suite have none)"
         )
+    return file
+
+
+def peek(path: str | Path) -> dict[str, Any]:
+    """A policy file's contents (of a file, or of a run directory holding one), checked."""
+    file = _file(Path(path))
     contents = torch.load(file, weights_only=True)
     if contents.get("format") != FORMAT:
         raise PolicyError(f"{file}: policy format {contents.get('format')!r}, expected {FORMAT}")
-    agent_class, config_class = _import(contents["agent_class"]), _import(contents["config_class"])
+    return contents
+
+
+def agent_class(contents: dict[str, Any]) -> type:
+    """The agent class a policy file names (the suite's own packages only)."""
+    return _import(contents["agent_class"])
+
+
+def load(path: str | Path):
+    """The agent of a policy file (or of a run directory holding one), ready to act, and the
+    file's contents without the state: ``(agent, info)``."""
+    contents = peek(path)
+    cls, config_class = agent_class(contents), _import(contents["config_class"])
     config = config_class(**contents["config"])
-    agent = agent_class(contents["observation_size"], contents["action_low"].numpy(),
+    agent = cls(contents["observation_size"], contents["action_low"].numpy(),
                         contents["action_high"].numpy(), contents["seed"], config)  # fmt: skip
     agent.load_policy_state(contents["state"])
     agent.reset()

@@ -459,9 +459,11 @@ def _extra(w: _Writer, s: Section) -> None:
     )
     w.table(table, "extra-evals", "mean score over runs per policy and failure")
     extra = s.evals_extra
-    for (task, method, sweep), _ in extra[extra["sweep"] != ""].groupby(
+    for (task, method, sweep), g in extra[extra["sweep"] != ""].groupby(
         ["task", "method", "sweep"], sort=False
     ):
+        if g["severity"].nunique() < 2:
+            continue  # one severity is a point, not a curve: the table has it
         w.figure(
             figures.extra_sweep(extra, task, method, sweep),
             f"{task}-{method}-{sweep.replace(':', '-')}-sweep",

@@ -3,6 +3,11 @@ alone, it acts exactly as the trained agent did at the end of training."""
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -73,12 +78,11 @@ def test_a_policy_file_names_only_the_suites_classes(tmp_path):
 
 
 # ---------------------------------------------------------------- fffb eval
-def _cli(*args):
-    import subprocess
-    import sys
-    from pathlib import Path
+ROOT = Path(__file__).resolve().parents[1]
 
-    root = Path(__file__).resolve().parents[1]
+
+def _cli(*args):
+    root = ROOT
     return subprocess.run([sys.executable, "-m", "fffb.cli", *args], capture_output=True,
                           text=True, timeout=600, cwd=root)  # fmt: skip
 
@@ -154,8 +158,10 @@ def test_fffb_render_writes_an_annotated_clip(tmp_path, suffix):
                "--out", str(tmp_path / f"clip{suffix}"))  # fmt: skip
     assert out.returncode == 0, out.stderr
     frames = imageio.mimread(tmp_path / f"clip{suffix}")
-    assert len(frames) == int(out.stdout.split(": ")[1].split()[0]) >= 5
+    counts = out.stdout.split(": ")[1].split()  # "<frames> frames of <steps> steps, ..."
+    assert len(frames) == int(counts[0]) == int(counts[3]) >= 5  # a frame a step
     assert frames[0].std() > 5  # not blank
+    assert any(np.abs(f.astype(int) - frames[0].astype(int)).max() > 0 for f in frames[1:])
 
 
 def test_a_rollout_marks_the_failure_and_reads_w(tmp_path):
@@ -195,3 +201,44 @@ def test_the_report_shows_frames_of_a_run_that_kept_its_policy(tmp_path, task, f
     assert list((tmp_path / "report").glob(f"figures/*watch-{failure}.png"))
     paths = list((tmp_path / "report").glob(f"figures/*paths-{failure}.png"))
     assert bool(paths) == (task == "snake")  # the head's path: the snake's picture
+
+
+def test_bad_input_to_the_policy_commands_exits_2_naming_it(tmp_path):
+    spec = RunSpec(method="actor-critic", seed=0, episodes=1, **SHORT)
+    run = tmp_path / spec.run_id
+    train_run(spec, run)
+    out = _cli("render", str(tmp_path / "nope"), "--out", str(tmp_path / "x.gif"))
+    assert out.returncode == 2 and "not a run directory" in out.stderr
+    out = _cli("render", str(run), "--policy", "ff", "--out", str(tmp_path / "x.gif"))
+    assert out.returncode == 2 and "has no policy 'ff'" in out.stderr
+    out = _cli("render", str(run), "--failure", "nope", "--out", str(tmp_path / "x.gif"))
+    assert out.returncode == 2 and "nope" in out.stderr
+    out = _cli("eval", str(run), "--failure", "none", "--policies", "ff")
+    assert out.returncode == 2 and "none of the policies ff" in out.stderr
+    out = _cli("eval", str(tmp_path / "nope"), "--failure", "none")
+    assert out.returncode == 2 and "no such run" in out.stderr
+    out = _cli("export", str(run), "--policy", "ff", "--out", str(tmp_path / "ff.pt"))
+    assert out.returncode == 2 and "FB/FF method" in out.stderr
+
+
+def test_a_sweep_of_one_severity_draws_no_curve(tmp_path):
+    import reports
+
+    spec = RunSpec(method="fffb", seed=0, episodes=1, **SHORT)
+    run = tmp_path / "store" / spec.run_id
+    train_run(spec, run)
+    assert _cli("eval", str(run), "--sweep", "delay:steps=2", "--episodes", "1").returncode == 0
+    reports.build(run.parent, tmp_path / "report", reps=20)
+    assert "fffb eval" in (tmp_path / "report" / "report.md").read_text()  # the table
+    assert not list((tmp_path / "report").glob("figures/*sweep.png"))
+
+
+def test_the_readmes_python_example_runs(tmp_path):
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"a test runs this block\):\n\n```python\n(.*?)```", readme, re.S).group(1)
+    spec = RunSpec(method="fffb", seed=0, episodes=1, **SHORT)
+    train_run(spec, tmp_path / "smoke" / spec.run_id)
+    code = block.replace('"results/smoke"', repr(str(tmp_path / "smoke")))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "FF under occlusion-x:" in out.stdout
