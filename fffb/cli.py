@@ -332,7 +332,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-POLICIES = ("composed", "fb", "ff")
+POLICIES = ("composed", "fb", "ff", "composed-held", "composed-mode")
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

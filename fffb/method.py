@@ -130,6 +130,17 @@ class FFFBNetworks(nn.Module):
 FB, FF, SUM = 0, 1, 2  # the branch that produced an action (per seed)
 _BRANCH = {"fb": FB, "ff": FF}
 
+#: The act modes. The composed policy samples the mixture (eq. 13) when stochastic; the paper
+#: makes it deterministic for evaluation without saying what that means for a mixture (OPEN), so
+#: three readings are modes of their own: ``composed`` the location of the component w favours
+#: at each step (w >= 0.5: pi_FB), so it may switch component step by step; ``composed-held``
+#: the component w favours at the episode's first step, held for the episode; ``composed-mode``
+#: the mixture's mode between the two locations: the one where w pi_FB + (1 - w) pi_FF is
+#: higher (the exact mode of a bimodal mixture lies near one of them when they are apart). All
+#: three sample alike when stochastic; training always samples.
+COMPOSED = ("composed", "composed-held", "composed-mode")
+MODES = ("composed", "fb", "ff", "composed-held", "composed-mode")
+
 
 def _seed_generators(seed: int) -> tuple[torch.Generator, torch.Generator, np.random.SeedSequence]:
     """(init generator, sampling generator, sampling seed sequence) of one seed."""
@@ -218,7 +229,7 @@ class BatchedFFFB:
     a group can be split, merged or resumed seed by seed.
     """
 
-    modes = ("composed", "fb", "ff")
+    modes = MODES
     sampled_metrics = frozenset(SAMPLED)
 
     def __init__(
@@ -303,6 +314,8 @@ class BatchedFFFB:
         # diagnostics only (nothing learnt reads them): each seed's updates so far, and its
         # episode's step count and running sums for ``value_bias``
         self.steps_done = torch.zeros(n, dtype=torch.int64)
+        # composed-held's choice this episode (-1: not made yet; evaluation only)
+        self.held = torch.full((n,), -1, dtype=torch.int8)
         self.diag = {"t": torch.zeros(n, dtype=torch.int64),
                      "sum_v": torch.zeros(n, dtype=torch.float64),
                      "sum_g": torch.zeros(n, dtype=torch.float64)}  # fmt: skip
@@ -385,6 +398,7 @@ class BatchedFFFB:
         self.traces.reset(idx)
         for v in self.diag.values():
             v[idx] = 0
+        self.held[idx] = -1
         self.has_last[idx] = False
         self.has_base[idx] = False
 
@@ -417,7 +431,7 @@ class BatchedFFFB:
         ff = parts.student_t("ff", parts.features(self.ha))
         w = self._ratio(fb, ff)[0]  # [N, 1]
         self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it
-        mixture = mode == "composed" and self.cfg.composition != "sum"
+        mixture = mode in COMPOSED and self.cfg.composition != "sum"
         y_fb, y_ff = torch.zeros(shape), torch.zeros(shape)
         u = torch.full((n,), 0.5, dtype=torch.float64)
         if not deterministic:  # each seed from its own generator, in a single-seed run's order
@@ -428,12 +442,13 @@ class BatchedFFFB:
                 if mixture:
                     u[i] = torch.rand((), generator=gen).item()
         a_fb, a_ff = fb.loc + fb.scale * y_fb, ff.loc + ff.scale * y_ff
-        if mode == "composed" and not mixture:
+        if mode in COMPOSED and not mixture:
             branch = torch.full((n,), SUM)
             a = a_fb + a_ff
         elif mixture:
             w1 = w[:, 0]
-            take_fb = w1 >= 0.5 if deterministic else u.float() < w1
+            take_fb = self._deterministic_choice(mode, w, fb, ff) if deterministic else (
+                u.float() < w1)  # fmt: skip
             branch = torch.where(take_fb, FB, FF)
             a = torch.where(take_fb[:, None, None], a_fb, a_ff)
         else:
@@ -456,6 +471,21 @@ class BatchedFFFB:
             self.hs, self.ha = torch.where(m3, hs, self.hs), torch.where(m3, ha, self.ha)
             self.has_last |= mask
         return self._to_env(a[:, 0])
+
+    def _deterministic_choice(self, mode: str, w, fb, ff) -> torch.Tensor:
+        """[N] bool: whether the deterministic composed policy ``mode`` acts with pi_FB (see
+        :data:`COMPOSED`)."""
+        w1 = w[:, 0]
+        if mode == "composed-mode":
+            at_fb = dist.mixture_log_prob(w, dist.log_prob(fb, fb.loc), dist.log_prob(ff, fb.loc))
+            at_ff = dist.mixture_log_prob(w, dist.log_prob(fb, ff.loc), dist.log_prob(ff, ff.loc))
+            return (at_fb >= at_ff)[:, 0]
+        take = w1 >= 0.5
+        if mode == "composed-held":
+            first = self.held < 0  # the episode's first step: decide, then hold
+            self.held = torch.where(first, take.to(torch.int8), self.held)
+            take = self.held == 1
+        return take
 
     def _ratio(self, fb, ff):
         """w (eq. 28; clamped by ``w_clip``, held at 1 during ``fb_first_episodes``), d, H_FB,
@@ -842,6 +872,7 @@ class BatchedFFFB:
         self.has_last, self.has_base = self.has_last[idx], self.has_base[idx]
         self.episodes_done = self.episodes_done[idx]
         self.steps_done = self.steps_done[idx]
+        self.held = self.held[idx]
         self.diag = {k: v[idx] for k, v in self.diag.items()}
         for obj in (self.optimizer, self.target, self.traces, self.temperature):
             for k in obj.STATE:
@@ -926,10 +957,12 @@ class FFFBAgent(Agent):
     the N = 1 case of :class:`BatchedFFFB` (same code; ``nets`` is the seed's nn.Module copy,
     whose parameters view the batched buffers, for inspection).
 
-    Modes: "composed" (training policy), "fb", "ff". Deterministic acting uses the location of
-    pi_FB / pi_FF, and for "composed" the location of the component with the larger weight
-    (w >= 0.5 -> FB). Actions are unbounded Student-t draws squashed into the bounds
-    (``config.action_squash``); ln pi is evaluated at the unbounded draw.
+    Modes: "composed" (training policy), "fb", "ff", and the two other readings of a
+    deterministic composed policy, "composed-held" and "composed-mode" (:data:`COMPOSED`).
+    Deterministic acting uses the location of pi_FB / pi_FF, and for "composed" the location of
+    the component with the larger weight (w >= 0.5 -> FB). Actions are unbounded Student-t
+    draws squashed into the bounds (``config.action_squash``); ln pi is evaluated at the
+    unbounded draw.
 
     Ablation ``composition="sum"`` (FEL-style): a = a_FB + a_FF with a_FB ~ pi_FB, a_FF ~ pi_FF
     drawn independently; deterministic: loc_FB + loc_FF. The density of the sum (a convolution of
@@ -939,7 +972,7 @@ class FFFBAgent(Agent):
     gradient. w (eq. 28) is still computed, reported and used as the regularizer's weight w^2.
     """
 
-    modes = ("composed", "fb", "ff")
+    modes = MODES
     sampled_metrics = frozenset(SAMPLED)
 
     def __init__(

@@ -68,7 +68,7 @@ from protocols import failures, methods
 
 __all__ = ["EvalSpec", "FailureEntry", "Protocol", "ProtocolError", "load", "loads"]
 
-POLICIES = ("composed", "fb", "ff")
+POLICIES = ("composed", "fb", "ff", "composed-held", "composed-mode")
 #: episodes between checkpoints when a protocol does not say (0 would lose a killed run's work;
 #: a run also saves at the episode boundary where Ctrl-C or SIGTERM stops it)
 DEFAULT_CHECKPOINT_EVERY = 25

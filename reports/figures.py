@@ -39,7 +39,8 @@ __all__ = [
 #: the success rule's two groups ("unsuccessful": missed the rule; in this suite a "failure" is a
 #: sensing failure)
 SPLIT_COLORS = {"successful": "#1f77b4", "unsuccessful": "#d62728"}
-POLICY_COLORS = {"composed": "#333333", "fb": "#1f77b4", "ff": "#ff7f0e"}
+POLICY_COLORS = {"composed": "#333333", "fb": "#1f77b4", "ff": "#ff7f0e",
+                 "composed-held": "#7f7f7f", "composed-mode": "#9467bd"}  # fmt: skip
 LABELS = {
     "score": "score (sum of rewards)",
     "w": "mixture ratio w",

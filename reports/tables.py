@@ -31,7 +31,7 @@ __all__ = [
     "status_table",
 ]
 
-POLICIES = ("composed", "fb", "ff")
+POLICIES = ("composed", "fb", "ff", "composed-held", "composed-mode")
 _KEY = ["task", "method"]
 
 

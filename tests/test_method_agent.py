@@ -37,8 +37,8 @@ def run(agent, steps, start=0, reset_every=50, episode_seed=None):
 def test_is_an_agent_and_modes():
     agent = make()
     assert isinstance(agent, Agent)
-    assert agent.modes == ("composed", "fb", "ff")
-    with pytest.raises(ValueError, match="valid modes: \\('composed', 'fb', 'ff'\\)"):
+    assert agent.modes == ("composed", "fb", "ff", "composed-held", "composed-mode")
+    with pytest.raises(ValueError, match="valid modes: \\('composed', 'fb', 'ff', "):
         agent.act(toy_obs(0), mode="both")
 
 
@@ -282,3 +282,31 @@ def test_config_rejects_bad_values():
         FFFBConfig(eta=2.0)
     with pytest.raises(ValueError, match="unknown FFFBConfig field"):
         FFFBConfig().replace(nope=1)
+
+
+def test_the_three_readings_of_a_deterministic_composed_policy():
+    """composed: per step, the component w favours; composed-held: the first step's choice for
+    the episode; composed-mode: the location with the higher mixture density."""
+    agent = make(seed=4)
+    core = agent.core
+    agent.reset()
+    picks = {m: [] for m in ("composed", "composed-held", "composed-mode")}
+    for t in range(40):
+        obs = toy_obs(t)
+        for mode in picks:  # act advances h^a: compare the choices on the same state
+            state = (core.hs.clone(), core.ha.clone())
+            a = agent.act(obs, mode=mode, deterministic=True)
+            core.hs, core.ha = state
+            fb = agent.act(obs, mode="fb", deterministic=True)
+            core.hs, core.ha = state
+            ff = agent.act(obs, mode="ff", deterministic=True)
+            core.hs, core.ha = state
+            assert np.array_equal(a, fb) or np.array_equal(a, ff)
+            picks[mode].append("fb" if np.array_equal(a, fb) else "ff")
+            w = agent.last_w
+        assert picks["composed"][-1] == ("fb" if w >= 0.5 else "ff")
+        agent.act(obs)  # advance h^a once per step
+    assert len(set(picks["composed-held"])) == 1  # held for the episode
+    assert picks["composed-held"][0] == picks["composed"][0]
+    agent.reset()  # a new episode decides again
+    assert core.held[0] == -1

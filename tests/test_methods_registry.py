@@ -15,7 +15,7 @@ def test_registered_names_and_modes():
     names = methods.names()
     for name in ["fffb", "fffb-no-reg", "fffb-sum", "fffb-full-graph", "fffb-mse-value"]:
         assert name in names
-        assert methods.modes(name) == ("composed", "fb", "ff")
+        assert methods.modes(name) == ("composed", "fb", "ff", "composed-held", "composed-mode")
         assert methods.describe(name)
     assert "beta_a=0.0" in methods.describe("fffb-no-reg")
 
