@@ -43,6 +43,8 @@ class Rollout:
     stiffness: list[np.ndarray] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
     frame_steps: list[int] = field(default_factory=list)
+    #: why the env drew no frames (e.g. a missing renderer), "" when it did
+    render_error: str = ""
 
 
 def rollout(
@@ -93,8 +95,12 @@ def rollout(
             if "stiffness" in info:
                 out.stiffness.append(np.asarray(info["stiffness"], dtype=float).copy())
             take = out.steps % every == 0 if wanted is None else out.steps in wanted
-            if frames and take:
-                frame = env.render()
+            if frames and take and not out.render_error:
+                try:
+                    frame = env.render()
+                except Exception as err:  # a renderer the task's env lacks: the episode goes on
+                    out.render_error = f"{type(err).__name__}: {err}"
+                    frame = None
                 if frame is not None:
                     out.frames.append(np.asarray(frame))
                     out.frame_steps.append(out.steps)
@@ -140,7 +146,8 @@ def write_video(r: Rollout, path: Path, fps: int = 30) -> Path:
     if path.suffix not in (".gif", ".mp4"):
         raise ValueError(f"--out must end in .gif or .mp4, got {path.name!r}")
     if not r.frames:
-        raise ValueError(f"the {r.task} env rendered no frames")
+        why = f": {r.render_error}" if r.render_error else ""
+        raise ValueError(f"the {r.task} env rendered no frames{why}")
     frames = [annotate(f, *_caption(r, i)) for i, f in enumerate(r.frames)]
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".gif":

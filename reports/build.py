@@ -510,6 +510,7 @@ def _watch(w: _Writer, s: Section) -> None:
             "border while the failure is active. `fffb render` writes the whole episode."
         ),
     )
+    errors = set()
     for name, spec in failures.items():
         strips, rollouts = {}, {}
         for mode in [m for m in ("composed", "fb", "ff") if m in agent.modes]:
@@ -519,6 +520,8 @@ def _watch(w: _Writer, s: Section) -> None:
             r.frame_steps = [r.frame_steps[i] for i in keep] if r.frame_steps else []
             if r.frames:
                 strips[f"{mode}: score {r.score:.1f}"] = render.strip(r)
+            if r.render_error:
+                errors.add(r.render_error)
             rollouts[mode] = r
         if strips:
             title = f"{run['task']} / {run['method']} seed {run['seed']}: failure {name}"
@@ -538,6 +541,12 @@ def _watch(w: _Writer, s: Section) -> None:
                 "band where the marker is occluded shaded; right: the joints' mean stiffness (the "
                 "actuators' state, after their lag), the failure's active steps shaded.",
             )
+    if errors:
+        w.add(
+            Text(
+                f"No frames: the {run['task']} env could not render ({'; '.join(sorted(errors))})."
+            )
+        )
 
 
 def _section(out_dir: Path, s: Section, reps: int, seed: int, many: bool):

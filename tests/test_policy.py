@@ -242,3 +242,22 @@ def test_the_readmes_python_example_runs(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "FF under occlusion-x:" in out.stdout
+
+
+def test_a_task_that_cannot_render_leaves_frames_out_and_says_why(tmp_path, monkeypatch):
+    import gymnasium
+
+    from protocols import render
+
+    spec = RunSpec(method="fffb", seed=0, episodes=1, **SHORT)
+    run = tmp_path / spec.run_id
+    train_run(spec, run)
+
+    def no_renderer(self):
+        raise gymnasium.error.DependencyNotInstalled("no renderer here")
+
+    monkeypatch.setattr(gymnasium.Wrapper, "render", no_renderer)
+    r = render.rollout(run, "fb", "none", every=1)
+    assert r.steps > 1 and not r.frames and "no renderer here" in r.render_error
+    with pytest.raises(ValueError, match="no renderer here"):
+        render.write_video(r, tmp_path / "x.gif")
