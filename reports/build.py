@@ -192,6 +192,24 @@ def _split(w: _Writer, s: Section) -> None:
         )
     if not drawn:
         w.add(Text("No run records d, H_fb or H_ff."))
+    for _, row in split.iterrows():
+        task, method = row["task"], row["method"]
+        w.figure(
+            figures.diagnostics(s, task, method),
+            f"{task}-{method}-diagnostics",
+            f"{task} / {method}: the method's per-episode diagnostics, split as above: the share "
+            "of steps with c(delta) > 0, V's bias against the discounted return, the heads' "
+            "scales, and the gradient norms of eq. 32's terms (policy gradient |c| |grad ln pi| "
+            "on FB and FF, the regularizer's on FF, the eta path's on FB; sampled every 20th "
+            "update).",
+        )
+        w.figure(
+            figures.collapses(s, task, method),
+            f"{task}-{method}-collapses",
+            f"{task} / {method}: each run that reached the threshold (trailing 10-episode mean) "
+            "and then fell below half of it, around that collapse: one line per run, episode 0 "
+            "the one that completes it.",
+        )
 
 
 def _ablation(w: _Writer, s: Section, reps: int, seed: int) -> None:

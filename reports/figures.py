@@ -47,7 +47,23 @@ LABELS = {
     "d": "distance d",
     "H_fb": "entropy H_FB",
     "H_ff": "entropy H_FF",
+    "coef_pos": "share of steps with c(delta) > 0",
+    "value_bias": "V bias: mean V(s_t) - G_t",
+    "scale_fb": "mean scale of pi_FB",
+    "scale_ff": "mean scale of pi_FF",
+    "g_pg_fb": "|c| |grad ln pi| on FB",
+    "g_pg_ff": "|c| |grad ln pi| on FF",
+    "g_reg_ff": "regularizer grad on FF",
+    "g_eta_fb": "eta-path grad on FB",
+    "g_step_fb": "applied (traced) PG step on FB",
 }
+#: the per-episode diagnostics of the method drawn in the report (``fffb.method.DIAGNOSTICS``,
+#: ``SAMPLED``), and those drawn around a late collapse
+DIAGNOSTIC_COLUMNS = ["coef_pos", "value_bias", "scale_fb", "scale_ff", "g_pg_fb", "g_pg_ff",
+                      "g_reg_ff", "g_eta_fb"]  # fmt: skip
+COLLAPSE_COLUMNS = ["score", "w", "d", "H_fb", "g_pg_fb", "g_eta_fb", "g_step_fb", "coef_pos"]
+#: episodes drawn before and after a collapse
+COLLAPSE_SPAN = (20, 10)
 _STYLE = {**sns.axes_style("whitegrid"), **sns.plotting_context("notebook", font_scale=0.9)}
 
 
@@ -118,11 +134,14 @@ def _split_curves(
     ]
     if not len(runs) or not columns:
         return None
-    fig = _figure(len(columns))
+    ncols = min(4, len(columns))
+    fig = _figure(ncols, -(-len(columns) // ncols))
+    for ax in fig.axes[len(columns) :]:
+        ax.set_visible(False)
     ok = runs["success"].astype(bool)
     groups = [("successful", list(runs.loc[ok, "run_id"])),
               ("unsuccessful", list(runs.loc[~ok, "run_id"]))]  # fmt: skip
-    for ax, column in zip(fig.axes, columns, strict=True):
+    for ax, column in zip(fig.axes, columns, strict=False):
         for name, ids in groups:
             if ids:
                 mat = curves(section.episodes, ids, column)
@@ -181,6 +200,52 @@ def decomposition(section: Section, task: str, method: str) -> Figure | None:
     """d, H_FB, H_FF per episode, successes and failures separately (Fig. 6); None for a
     method that records none of them."""
     return _split_curves(section, task, method, ["d", "H_fb", "H_ff"])
+
+
+@_styled
+def diagnostics(section: Section, task: str, method: str) -> Figure | None:
+    """The method's per-episode diagnostics, successes and failures separately; None for runs
+    that record none of them."""
+    return _split_curves(section, task, method, DIAGNOSTIC_COLUMNS)
+
+
+@_styled
+def collapses(section: Section, task: str, method: str) -> Figure | None:
+    """Around each late collapse (the trailing 10-episode score reached the threshold, then fell
+    below half of it: ``metrics.first_collapse``): the score, w, d, H_FB and diagnostics of
+    each collapsing run against episodes from its collapse, one line per run; None if no run
+    collapses."""
+    rule = section.rules.get(task)
+    done = section.done
+    runs = done[(done["task"] == task) & (done["method"] == method)]
+    if rule is None or not len(runs):
+        return None
+    eps = section.episodes[section.episodes["run_id"].isin(runs["run_id"])]
+    found = []
+    for rid, g in eps.sort_values("episode").groupby("run_id", sort=False):
+        at = metrics.first_collapse(g["score"].to_numpy(float), rule.threshold, 10)
+        if at is not None:
+            found.append((rid, at, g))
+    columns = [c for c in COLLAPSE_COLUMNS if c in eps and eps[c].notna().any()]
+    if not found or not columns:
+        return None
+    before, after = COLLAPSE_SPAN
+    seeds = runs.set_index("run_id")["seed"]
+    fig = _figure(4, -(-len(columns) // 4), width=4.2, height=3.0)
+    for ax in fig.axes[len(columns) :]:
+        ax.set_visible(False)
+    for ax, column in zip(fig.axes, columns, strict=False):
+        for rid, at, g in found:
+            x = g["episode"].to_numpy(int) + 1 - at  # 0: the episode that completes the collapse
+            keep = (x >= -before) & (x <= after)
+            ax.plot(x[keep], g[column].to_numpy(float)[keep], lw=1.2,
+                    label=f"seed {seeds[rid]} (at {at})")  # fmt: skip
+        ax.axvline(0, color="red", ls=":", lw=1)
+        ax.set_xlabel("episodes from the collapse")
+        ax.set_ylabel(LABELS.get(column, column))
+    fig.axes[0].legend(fontsize="x-small")
+    fig.suptitle(f"{task} / {method}: late collapses ({len(found)} runs)", wrap=True)
+    return fig
 
 
 @_styled

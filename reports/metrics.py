@@ -7,6 +7,7 @@ that stopped early (a diverged run). A 1-D ``scores`` array is one run's curve.
 * ``valid`` - a run's curve without its NaN tail
 * ``tail_mean`` - mean of the final ``window`` values of a curve (the success window)
 * ``first_reach`` - episodes trained when the rolling ``window`` mean first reaches a threshold
+* ``first_collapse`` - episodes trained when, after reaching it, that mean falls below half
 * ``mean_band`` - per-episode mean over runs with a 95% t-interval
 * ``bootstrap_band`` - per-episode mean over runs with a percentile-bootstrap interval (the
   figures' bands)
@@ -35,6 +36,7 @@ __all__ = [
     "SEVERITY_PARAM",
     "Severity",
     "bootstrap_band",
+    "first_collapse",
     "first_reach",
     "mean_band",
     "mean_change",
@@ -101,6 +103,22 @@ def first_reach(scores: np.ndarray, threshold: float, window: int) -> int | None
     rolling = np.convolve(x, np.ones(window) / window, mode="valid")
     hit = np.flatnonzero(rolling >= threshold - 1e-9 * max(1.0, abs(threshold)))
     return int(hit[0] + window) if hit.size else None
+
+
+def first_collapse(scores: np.ndarray, threshold: float, window: int) -> int | None:
+    """Episodes trained when, after the trailing ``window`` mean first reached ``threshold``,
+    it first falls below half of it (a late collapse); None if it never does (or never reached).
+
+    >>> first_collapse(np.array([0.0] * 5 + [1000.0] * 10 + [100.0] * 10), 950, 5)
+    18
+    """
+    x = valid(scores)
+    reached = first_reach(x, threshold, window)
+    if reached is None:
+        return None
+    trailing = np.convolve(x, np.ones(window) / window, mode="valid")  # [j]: episodes j..j+w-1
+    after = np.flatnonzero(trailing[reached - window + 1 :] < threshold / 2)
+    return int(after[0] + reached + 1) if after.size else None
 
 
 def bootstrap_band(

@@ -102,19 +102,13 @@ def run_outcome(scores: np.ndarray) -> dict[str, float]:
     """
     final = float(scores[-FINAL_WINDOW:].mean())
     reached = metrics.first_reach(scores, THRESHOLD, TRAILING)
-    collapse = math.nan
-    if reached is not None:
-        trailing = np.convolve(scores, np.ones(TRAILING) / TRAILING, mode="valid")
-        # trailing[j] is the mean of episodes j .. j + TRAILING - 1, known after j + TRAILING
-        after = np.flatnonzero(trailing[reached - TRAILING + 1 :] < THRESHOLD / 2)
-        if after.size:
-            collapse = float(after[0] + reached + 1)
+    collapse = metrics.first_collapse(scores, THRESHOLD, TRAILING)
     return {
         "success": final >= THRESHOLD,
         "obvious_failure": final < OBVIOUS_BELOW,
         "final_score": final,
         "reached_at": math.nan if reached is None else float(reached),
-        "collapse_at": collapse,
+        "collapse_at": math.nan if collapse is None else float(collapse),
     }
 
 

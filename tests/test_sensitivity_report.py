@@ -13,7 +13,7 @@ from reports import metrics, sensitivity
 EPISODES = 300
 
 
-def _run(root, method: str, seed: int, scores: np.ndarray, w: np.ndarray) -> None:
+def _run(root, method: str, seed: int, scores: np.ndarray, w: np.ndarray, **extra) -> None:
     run = {"task": "cartpole-bullet", "method": method, "seed": seed, "episodes": EPISODES,
            "overrides": {}, "train_failure": [], "max_episode_steps": None,
            "eval": {"every": 0, "episodes": 0, "policies": [], "failures": []},
@@ -21,7 +21,7 @@ def _run(root, method: str, seed: int, scores: np.ndarray, w: np.ndarray) -> Non
     rid = store.run_id(run)
     store.write_json(root / rid / store.SPEC, {"run_id": rid, "run": run})
     rows = pd.DataFrame({"episode": np.arange(EPISODES), "steps": 10, "score": scores, "w": w,
-                         "wall_s": 0.0, "diverged": False})  # fmt: skip
+                         "wall_s": 0.0, "diverged": False, **extra})  # fmt: skip
     store.write_parquet(root / rid / store.EPISODES, rows)
     store.mark_done(root / rid)
 
@@ -62,3 +62,19 @@ def test_runs_shorter_than_stage_2s_are_left_to_stage_1(tmp_path):
     for p in short.glob("*/episodes.parquet"):
         store.write_parquet(p, pd.read_parquet(p).iloc[:30])
     assert sensitivity.long_table(short).empty
+
+
+def test_the_report_draws_the_diagnostics_and_each_late_collapse(tmp_path):
+    import reports
+
+    crash = np.r_[np.zeros(40), np.full(160, 1000.0), np.full(100, 100.0)]  # collapses at 206
+    rise = np.r_[np.zeros(40), np.full(EPISODES - 40, 1000.0)]
+    diag = {"coef_pos": np.full(EPISODES, 0.4), "g_pg_fb": np.linspace(0, 1, EPISODES),
+            "d": np.r_[np.full(200, 0.1), np.full(100, 1.2)]}  # fmt: skip
+    _run(tmp_path, "fffb", 0, crash, np.full(EPISODES, 0.7), **diag)
+    _run(tmp_path, "fffb", 1, rise, np.full(EPISODES, 0.7), **diag)
+    reports.build(tmp_path, tmp_path / "report", reps=20)
+    figures = {p.name for p in (tmp_path / "report" / "figures").iterdir()}
+    assert any(n.endswith("fffb-diagnostics.png") for n in figures)
+    assert any(n.endswith("fffb-collapses.png") for n in figures)
+    assert "fell below half of it" in (tmp_path / "report" / "report.md").read_text()
