@@ -109,7 +109,7 @@ def load(path: str | Path):
     cls, config_class = agent_class(contents), _import(contents["config_class"])
     config = config_class(**contents["config"])
     agent = cls(contents["observation_size"], contents["action_low"].numpy(),
-                        contents["action_high"].numpy(), contents["seed"], config)  # fmt: skip
+                contents["action_high"].numpy(), contents["seed"], config)  # fmt: skip
     agent.load_policy_state(contents["state"])
     agent.reset()
     return agent, {k: v for k, v in contents.items() if k != "state"}
