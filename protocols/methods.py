@@ -10,7 +10,7 @@ the ``baselines`` package is imported; the registry imports it lazily, on the fi
 >>> from gymnasium.spaces import Box
 >>> agent = make("fffb", Box(-1.0, 1.0, (5,)), Box(-1.0, 1.0, (1,)), seed=0, beta_T=5.0)
 >>> modes("fffb")
-('composed', 'fb', 'ff')
+('composed', 'fb', 'ff', 'composed-held', 'composed-mode')
 """
 
 from __future__ import annotations
