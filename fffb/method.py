@@ -661,12 +661,12 @@ class BatchedFFFB:
         # value_bias: sum_t G_t = sum_k r_k (1 - gamma^(k+1)) / (1 - gamma) (+ the bootstrap)
         gamma, dg = cfg.gamma, self.diag
         r = cfg.reward_multiplier * reward[:, 0]
+        share = (1.0 - invariant.scalar_pow(gamma, dg["t"] + 1)) / (1.0 - gamma)  # t steps in
         dg["sum_v"] += v.detach()[:, 0].double()
-        dg["sum_g"] += r * (1.0 - invariant.scalar_pow(gamma, dg["t"] + 1)) / (1.0 - gamma)
+        dg["sum_g"] += r * share
         dg["t"] += 1
         steps = dg["t"].double()
-        boot = v_next.detach()[:, 0].double() * gamma * (
-            1.0 - invariant.scalar_pow(gamma, dg["t"])) / (1.0 - gamma)  # fmt: skip
+        boot = v_next.detach()[:, 0].double() * gamma * share  # gamma (1 - gamma^T) / (1 - gamma)
         boot = torch.where(terminated, 0.0, boot)
         ended = terminated | torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
         nan = torch.full((n,), math.nan, dtype=torch.float64)

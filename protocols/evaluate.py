@@ -161,9 +161,9 @@ def runs_with_policies(
             skipped.append((run, "not finished"))
         elif not (run / store.POLICY).exists():
             skipped.append((run, f"no {store.POLICY} (finished by an older version)"))
-        elif policies is not None and not set(policies) & set(_modes(run)):
+        elif policies is not None and not set(policies) & set(modes := _modes(run)):
             skipped.append((run, f"its method has none of the policies {', '.join(policies)} "
-                                 f"(it has {', '.join(_modes(run))})"))  # fmt: skip
+                                 f"(it has {', '.join(modes)})"))  # fmt: skip
         else:
             ready.append(run)
     return ready, skipped

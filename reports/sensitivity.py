@@ -173,14 +173,24 @@ def long_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def long_figure(table: pd.DataFrame):
+def _panels(table: pd.DataFrame):
+    """A figure of two panels sharing one row per variant (top to bottom in the table's order),
+    the variants named on the left: ``(fig, left, right, y)``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, 0.45 * len(table) + 1.6), layout="constrained")
     FigureCanvasAgg(fig)
-    ax_r, ax_w = fig.subplots(1, 2, sharey=True)
+    left, right = fig.subplots(1, 2, sharey=True)
     y = np.arange(len(table))
+    left.set_yticks(y, table["method"])
+    left.invert_yaxis()
+    left.set_xlim(0, 1)
+    return fig, left, right, y
+
+
+def long_figure(table: pd.DataFrame):
+    fig, ax_r, ax_w, y = _panels(table)
     n = table["runs"].to_numpy(float)
     for col, lo, hi, color, label, dy in (
         ("successes", "success_low", "success_high", "#1f77b4", "success (strict)", -0.12),
@@ -191,9 +201,6 @@ def long_figure(table: pd.DataFrame):
         ax_r.errorbar(rate, y + dy, xerr=[rate - table[lo], table[hi] - rate], fmt="o",
                       color=color, capsize=4, label=label)  # fmt: skip
     ax_r.axvline(25 / 30, color="grey", ls=":", lw=1, label="paper: 25 of 30")
-    ax_r.set_yticks(y, table["method"])
-    ax_r.invert_yaxis()
-    ax_r.set_xlim(0, 1)
     ax_r.set_xlabel("share of runs, 95% Wilson interval")
     ax_r.legend(fontsize=8, loc="lower right")
     fw = table["final_w"].to_numpy(float)
@@ -225,19 +232,10 @@ def markdown(table: pd.DataFrame) -> str:
 
 
 def figure(table: pd.DataFrame):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 0.45 * len(table) + 1.6), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax_f, ax_s = fig.subplots(1, 2, sharey=True)
-    y = np.arange(len(table))
+    fig, ax_f, ax_s, y = _panels(table)
     frac = table["ff_dominant_fraction"].to_numpy(float)
     ax_f.errorbar(frac, y, xerr=[frac - table["fraction_low"], table["fraction_high"] - frac],
                   fmt="o", color="#ff7f0e", capsize=4)  # fmt: skip
-    ax_f.set_yticks(y, table["method"])
-    ax_f.invert_yaxis()
-    ax_f.set_xlim(0, 1)
     lo, hi = WINDOW
     ax_f.set_xlabel(f"FF-dominant runs (mean w < 0.5 over episodes {lo}-{hi}), 95% Wilson")
     score = table["mean_score"].to_numpy(float)
