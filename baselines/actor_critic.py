@@ -1,7 +1,7 @@
 """``actor-critic`` (section 2.1's "traditional RL") and ``time-augmented`` (the same with the
 normalised elapsed time t / T_max appended to the state, after Musial et al. 2007).
 
-Networks: pi(a|s) is ``fffb.networks.StudentTHead`` and V(s) is ``fffb.method.ValueNet``, the
+Networks: pi(a|s) is ``fffb.networks.StudentTHead`` and V(s) is ``fffb.networks.ValueNet``, the
 method's pi_FB and V (3 x 100, LayerNorm + SiLU, learned Student-t dof). One online update per
 step, eq. 1-3 (``baselines.common``).
 
@@ -25,8 +25,7 @@ from torch import nn
 
 from baselines.common import OnlineActorCriticBase, detached_row, row
 from baselines.config import ActorCriticConfig, TimeAugmentedConfig
-from fffb.method import ValueNet
-from fffb.networks import StudentTHead, init_linear_
+from fffb.networks import StudentTHead, ValueNet, init_linear_
 
 __all__ = ["ActorCriticAgent", "ActorCriticNetworks", "TimeAugmentedAgent"]
 

@@ -2,7 +2,7 @@
 
 Architecture: x_t = [s_t, u(a_{t-1})] (u = tanh(a/2) of the unbounded previous draw, as the
 method's h^a input; zeros at the episode start) -> one-layer ``torch.nn.LSTM`` (100 units) ->
-h_t; the heads see [s_t, h_t] (``skip_obs``) and are the method's: V = ``fffb.method.ValueNet``,
+h_t; the heads see [s_t, h_t] (``skip_obs``) and are the method's: V = ``fffb.networks.ValueNet``,
 pi = ``fffb.networks.StudentTHead`` (3 x 100, LayerNorm + SiLU). By default one LSTM trunk is
 shared by pi and V; ``shared_lstm=False`` gives V its own LSTM over the same inputs (as
 sb3-contrib's RecurrentPPO), so value updates do not move the policy's features. The t-soft
@@ -30,8 +30,7 @@ from torch import nn
 
 from baselines.common import OnlineActorCriticBase, detached_row, row
 from baselines.config import LSTMConfig
-from fffb.method import ValueNet
-from fffb.networks import StudentTHead, init_linear_
+from fffb.networks import StudentTHead, ValueNet, init_linear_
 
 __all__ = ["LSTMAgent", "LSTMNetworks"]
 

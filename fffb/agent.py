@@ -16,11 +16,11 @@ Call order in an episode::
 from __future__ import annotations
 
 import abc
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol, Self
 
 import numpy as np
 
-__all__ = ["Agent", "action_bounds", "squash_action"]
+__all__ = ["Agent", "BatchedAgent", "action_bounds", "squash_action"]
 
 
 def action_bounds(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.dtype]:
@@ -119,3 +119,48 @@ class Agent(abc.ABC):
             raise ValueError(
                 f"{type(self).__name__} does not support mode {mode!r}; valid modes: {self.modes}"
             )
+
+
+class BatchedAgent(Protocol):
+    """N independent seeds of one method trained at once (row i behaves as the single-seed
+    agent ``agent_class`` built with seed ``seeds[i]``): what the seed-batched trainer
+    (``protocols.batched``) needs. :class:`fffb.method.BatchedFFFB` implements it.
+
+    Arrays are per row: ``act`` takes observations ``[n, obs]`` and returns actions
+    ``[n, act]``; ``observe`` takes the transition's arrays and returns each metric as an array
+    ``[n]``; ``live`` (a bool mask) leaves the other rows untouched (no draw, no change).
+    Seeds move between batches without losing anything: :meth:`subset` copies some rows into a
+    new batch, :meth:`assign` writes a batch's rows back, :meth:`select` drops the others."""
+
+    #: the single-seed agent a row behaves as (its ``state_dict`` is :meth:`seed_state`'s)
+    agent_class: type[Agent]
+    sampled_metrics: ClassVar[frozenset[str]]
+    cfg: Any
+    n: int
+
+    def reset(self, index: Any = None, seed: int | None = None) -> None:
+        """Episode start of rows ``index`` (default all)."""
+
+    def act(self, obs: np.ndarray, mode: str = "composed", deterministic: bool = False,
+            live: np.ndarray | None = None) -> np.ndarray: ...  # fmt: skip
+
+    def observe(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
+                next_obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                live: np.ndarray | None = None) -> dict[str, np.ndarray]: ...  # fmt: skip
+
+    def is_finite(self, rows: Any = None) -> np.ndarray:
+        """Per row: False when any floating state tensor of it holds NaN or Inf."""
+
+    def subset(self, index: Any) -> Self: ...
+
+    def assign(self, index: Any, other: Self, rows: Any = None) -> None: ...
+
+    def select(self, index: Any) -> None: ...
+
+    def seed_state(self, i: int) -> dict[str, Any]:
+        """Row i's state: an ``agent_class`` state_dict (checkpoints are per run)."""
+
+    def load_seed_state(self, i: int, state: dict[str, Any]) -> None: ...
+
+    def policy_state(self, i: int) -> dict[str, Any] | None:
+        """Row i's acting state (``Agent.policy_state``)."""

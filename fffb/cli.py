@@ -105,7 +105,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from protocols import methods
-    from protocols.train import RunSpec, train_run
+    from protocols.run import RunSpec
+    from protocols.train import train_run
 
     _get_task(args.task)
     if args.method not in methods.names():
@@ -145,8 +146,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         bar.update(1)
 
     from protocols.interrupt import EXIT_INTERRUPTED, stop_on_signals
+    from protocols.run import StaleRunError
     from protocols.store import RunDirError
-    from protocols.train import StaleRunError
 
     _check_writable(out, "--out")
     notice = "stopping: the run saves at the end of its current episode (Ctrl-C again aborts)"
@@ -184,7 +185,7 @@ def _check_writable(path: Path, what: str) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from protocols import runner, spec
+    from protocols import runner, spec, store
 
     try:
         protocol = spec.load(args.protocol, quick=args.quick)
@@ -209,7 +210,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{protocol.episodes} episodes) -> {root}"
     )
     store_protocol(protocol, root)  # first: a report of partial results knows the claims
-    from protocols.train import StaleRunError
+    from protocols.run import StaleRunError
 
     try:
         summary = runner.run(
@@ -240,7 +241,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     if summary.failed:
         for run_dir in runner.status(root)["failed"]:
-            print(f"  failed: {run_dir} (see {run_dir / 'error.json'})")
+            print(f"  failed: {run_dir} (see {run_dir / store.ERROR})")
     return 0 if summary.ok else 1
 
 
@@ -249,7 +250,7 @@ def store_protocol(protocol, root: Path) -> None:
     from protocols import store
 
     store.write_json(
-        root / "protocol.json",
+        root / store.PROTOCOL,
         {
             "name": protocol.name,
             "hash": protocol.hash,
@@ -261,7 +262,7 @@ def store_protocol(protocol, root: Path) -> None:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from protocols import runner
+    from protocols import runner, store
 
     root = Path(args.dir)
     if not root.is_dir():
@@ -280,7 +281,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     last = f"last {window[0]}" if len(window) == 1 else "success window"
     print(_table(table, ["status", "task", "method", "seed", "episodes", f"score ({last})"]))
     for run_dir in runner.status(root)["failed"]:
-        print(f"  failed: {run_dir} (see {run_dir / 'error.json'})")
+        print(f"  failed: {run_dir} (see {run_dir / store.ERROR})")
     return 0
 
 
@@ -339,7 +340,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from protocols import evaluate, failures
+    from protocols import evaluate, failures, store
 
     target = Path(args.target)
     if not target.is_dir():
@@ -359,7 +360,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise UsageError(f"--policies: {', '.join(bad) or 'none'}; valid: {', '.join(POLICIES)}")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
-    _import_store_plugins(target if (target / "protocol.json").exists() else target.parent)
+    _import_store_plugins(target if (target / store.PROTOCOL).exists() else target.parent)
     ready, skipped = evaluate.runs_with_policies(target, policies)
     for run, why in skipped:
         print(f"skipped {run}: {why}")
@@ -430,10 +431,11 @@ def _import_store_plugins(root: Path) -> None:
     that cannot be imported is named on stderr; the report goes on without it."""
     import json
 
+    from protocols import store
     from protocols.spec import import_plugins
 
-    files = [root / "protocol.json"] if (root / "protocol.json").exists() else []
-    files += sorted(root.glob("*/protocol.json"))
+    files = [root / store.PROTOCOL] if (root / store.PROTOCOL).exists() else []
+    files += sorted(root.glob(f"*/{store.PROTOCOL}"))
     for path in files:
         try:
             stored = json.loads(path.read_text())

@@ -31,18 +31,16 @@ from fffb.config import FFFBConfig
 from fffb.losses import BatchedTemperature, coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
 from fffb.networks import (
-    MLP,
-    DeepESN,
+    FFFBNetworks,
     StudentTHead,
     batched_esn_step,
     batched_linear,
     batched_mlp,
-    init_linear_,
 )
-from fffb.optim import BatchedTDAmsProp, SegmentLayout, _TLaPropAdapter
+from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
-__all__ = ["BatchedFFFB", "FFFBAgent", "FFFBNetworks"]
+__all__ = ["BatchedFFFB", "FFFBAgent"]
 
 # each seed's gradient view is a strided slice of the flat [N, P] buffer, by design
 warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout")
@@ -74,57 +72,6 @@ SAMPLED = (
 #: a seed's gradient norms are measured on its updates 0, k, 2k, ... (three extra partial backward
 #: passes each time; at k = 10 they cost ~10% of a 10-seed fused step on a 2-core Xeon, so 20)
 DIAGNOSE_EVERY = 20
-
-
-class ValueNet(nn.Module):
-    """V(s): MLP -> scalar."""
-
-    def __init__(self, obs_size: int, cfg: FFFBConfig) -> None:
-        super().__init__()
-        self.body = MLP(obs_size, cfg.hidden_sizes, cfg.layer_norm_affine)
-        self.head = nn.Linear(self.body.out_size, 1)
-
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return self.head(self.body(s)).squeeze(-1)
-
-
-class Dynamics(nn.Module):
-    """f(z, a) -> z' (deterministic)."""
-
-    def __init__(self, latent: int, act_size: int, cfg: FFFBConfig) -> None:
-        super().__init__()
-        self.body = MLP(latent + act_size, cfg.hidden_sizes, cfg.layer_norm_affine)
-        self.head = nn.Linear(self.body.out_size, latent)
-
-    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return self.head(self.body(torch.cat([z, a], dim=-1)))
-
-
-class FFFBNetworks(nn.Module):
-    """All parts of Fig. 4. ``value`` comes first so its parameters lead the flat buffer."""
-
-    def __init__(self, obs_size: int, act_size: int, cfg: FFFBConfig, gen: torch.Generator):
-        super().__init__()
-        esn = dict(
-            rho=cfg.spectral_radius, generator=gen, leak_rate=cfg.esn_leak_rate,
-            input_scaling=cfg.esn_input_scaling, connectivity=cfg.esn_connectivity,
-            readout=cfg.esn_readout,
-        )  # fmt: skip
-        self.esn_s = DeepESN(obs_size, cfg.esn_units, cfg.esn_layers, **esn)  # h^s
-        self.esn_a = DeepESN(act_size, cfg.esn_units, cfg.esn_layers, **esn)  # h^a
-        hs, ha, z = self.esn_s.out_size, self.esn_a.out_size, cfg.latent_size
-        head = dict(
-            hidden=cfg.hidden_sizes, affine=cfg.layer_norm_affine, dof=cfg.dof,
-            dof_min=cfg.dof_min, scale_min=cfg.scale_min,
-        )  # fmt: skip
-        self.value = ValueNet(obs_size, cfg)  # V(s)
-        self.fb = StudentTHead(obs_size, act_size, **head)  # pi_FB(a|s)
-        self.ff = StudentTHead(ha, act_size, **head)  # pi_FF(a|h^a)
-        self.encoder = StudentTHead(obs_size + hs, z, **head)  # q(z|s,h^s)
-        self.prior = StudentTHead(hs, z, **head)  # p(z|h^s)
-        self.dynamics = Dynamics(z, act_size, cfg)  # f(z,a)
-        self.decoder = StudentTHead(z, obs_size, **head)  # p(s'|z')
-        init_linear_(self, gen)
 
 
 FB, FF, SUM = 0, 1, 2  # the branch that produced an action (per seed)
@@ -232,6 +179,11 @@ class BatchedFFFB:
     modes = MODES
     sampled_metrics = frozenset(SAMPLED)
 
+    @property
+    def agent_class(self) -> type[FFFBAgent]:
+        """The single-seed agent a row behaves as (``fffb.agent.BatchedAgent``)."""
+        return FFFBAgent
+
     def __init__(
         self,
         observation_size: int,
@@ -286,7 +238,7 @@ class BatchedFFFB:
             if n != 1 or not keep_modules:
                 raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
             self._bind_modules(0)
-            self.optimizer = _TLaPropAdapter(
+            self.optimizer = TLaPropAdapter(
                 _ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
                 betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
             )  # fmt: skip
@@ -796,7 +748,7 @@ class BatchedFFFB:
         tensors = {k: v.detach().clone() for k, v in self._state_tensors().items()}
         tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
         state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
-        if isinstance(self.optimizer, _TLaPropAdapter):
+        if isinstance(self.optimizer, TLaPropAdapter):
             state["optimizer"] = copy.deepcopy(self.optimizer.state_dict())
         return state
 
@@ -846,9 +798,9 @@ class BatchedFFFB:
             if k not in tensors and (k == "steps_done" or k.startswith("diag.")):
                 v[i] = 0  # a state saved without the diagnostics' counters
                 continue
-            # detached: a state saved with requires_grad (the checkpoints of the code before
-            # a9fa63d hold the traces' divergence so) would make the row assignment a graph node
-            # and every later step's update of that tensor a link of an endless chain
+            # detached: a state saved with requires_grad (older checkpoints may hold the traces'
+            # divergence so) would make the row assignment a graph node and every later step's
+            # update of that tensor a link of an endless chain
             v[i] = tensors[k][j].detach()
         self.gens[i].set_state(tensors["generator"][j].clone())
 
@@ -1011,19 +963,10 @@ class FFFBAgent(Agent):
     def reset(self, seed: int | None = None) -> None:
         self.core.reset(seed=seed)
 
-    def _obs(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, self.obs_size))
-
     def act(
         self, obs: np.ndarray, mode: str = "composed", deterministic: bool = False
     ) -> np.ndarray:
         return self.core.act(np.asarray(obs)[None], mode, deterministic)[0]
-
-    def _ratio(self, fb, ff):
-        return self.core._ratio(fb, ff)
-
-    def _to_env(self, a: torch.Tensor) -> np.ndarray:
-        return self.core._to_env(a.reshape(-1))
 
     def observe(self, obs, action, reward, next_obs, terminated, truncated) -> dict[str, float]:
         m = self.core.observe(np.asarray(obs)[None], None, [reward], np.asarray(next_obs)[None],

@@ -1,4 +1,5 @@
-"""Networks of Fig. 4: MLPs (LayerNorm + SiLU), Student-t heads, deep echo state networks.
+"""Networks of Fig. 4: MLPs (LayerNorm + SiLU), Student-t heads, deep echo state networks, the
+value net V(s), the dynamics f(z, a) and the bundle of all parts (:class:`FFFBNetworks`).
 
 Every random initial value comes from an explicit ``torch.Generator``: modules are built inside
 ``torch.random.fork_rng`` (so the default initialisation leaves the global RNG untouched) and then
@@ -15,12 +16,16 @@ from torch import nn
 from torch.nn import functional as F
 
 from fffb import invariant
+from fffb.config import FFFBConfig
 from fffb.distributions import student_t
 
 __all__ = [
     "MLP",
     "DeepESN",
+    "Dynamics",
+    "FFFBNetworks",
     "StudentTHead",
+    "ValueNet",
     "batched_esn_step",
     "batched_linear",
     "batched_mlp",
@@ -214,3 +219,54 @@ def batched_esn_step(
         new.append(x)
         u = x
     return torch.cat(new, dim=-1)
+
+
+class ValueNet(nn.Module):
+    """V(s): MLP -> scalar."""
+
+    def __init__(self, obs_size: int, cfg: FFFBConfig) -> None:
+        super().__init__()
+        self.body = MLP(obs_size, cfg.hidden_sizes, cfg.layer_norm_affine)
+        self.head = nn.Linear(self.body.out_size, 1)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(s)).squeeze(-1)
+
+
+class Dynamics(nn.Module):
+    """f(z, a) -> z' (deterministic)."""
+
+    def __init__(self, latent: int, act_size: int, cfg: FFFBConfig) -> None:
+        super().__init__()
+        self.body = MLP(latent + act_size, cfg.hidden_sizes, cfg.layer_norm_affine)
+        self.head = nn.Linear(self.body.out_size, latent)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(torch.cat([z, a], dim=-1)))
+
+
+class FFFBNetworks(nn.Module):
+    """All parts of Fig. 4. ``value`` comes first so its parameters lead the flat buffer."""
+
+    def __init__(self, obs_size: int, act_size: int, cfg: FFFBConfig, gen: torch.Generator):
+        super().__init__()
+        esn = dict(
+            rho=cfg.spectral_radius, generator=gen, leak_rate=cfg.esn_leak_rate,
+            input_scaling=cfg.esn_input_scaling, connectivity=cfg.esn_connectivity,
+            readout=cfg.esn_readout,
+        )  # fmt: skip
+        self.esn_s = DeepESN(obs_size, cfg.esn_units, cfg.esn_layers, **esn)  # h^s
+        self.esn_a = DeepESN(act_size, cfg.esn_units, cfg.esn_layers, **esn)  # h^a
+        hs, ha, z = self.esn_s.out_size, self.esn_a.out_size, cfg.latent_size
+        head = dict(
+            hidden=cfg.hidden_sizes, affine=cfg.layer_norm_affine, dof=cfg.dof,
+            dof_min=cfg.dof_min, scale_min=cfg.scale_min,
+        )  # fmt: skip
+        self.value = ValueNet(obs_size, cfg)  # V(s)
+        self.fb = StudentTHead(obs_size, act_size, **head)  # pi_FB(a|s)
+        self.ff = StudentTHead(ha, act_size, **head)  # pi_FF(a|h^a)
+        self.encoder = StudentTHead(obs_size + hs, z, **head)  # q(z|s,h^s)
+        self.prior = StudentTHead(hs, z, **head)  # p(z|h^s)
+        self.dynamics = Dynamics(z, act_size, cfg)  # f(z,a)
+        self.decoder = StudentTHead(z, obs_size, **head)  # p(s'|z')
+        init_linear_(self, gen)

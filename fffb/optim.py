@@ -29,6 +29,7 @@ __all__ = [
     "FlatSlice",
     "FlatTDAmsProp",
     "SegmentLayout",
+    "TLaPropAdapter",
     "make_optimizer",
 ]
 
@@ -258,7 +259,7 @@ class BatchedTDAmsProp:
             getattr(self, key).copy_(state[key])
 
 
-class _TLaPropAdapter:
+class TLaPropAdapter:
     """The reference: tmomentum's TLaProp over the (flat-viewed) parameters."""
 
     def __init__(self, flat: FlatParams, **kwargs) -> None:
@@ -282,5 +283,5 @@ def make_optimizer(kind: str, flat: FlatParams, **kwargs):
     if kind == "fast":
         return FlatTDAmsProp(flat, **kwargs)
     if kind == "tlaprop":
-        return _TLaPropAdapter(flat, **kwargs)
+        return TLaPropAdapter(flat, **kwargs)
     raise ValueError(f"optimizer must be 'fast' or 'tlaprop', got {kind!r}")

@@ -1,19 +1,16 @@
 """The seed-batched trainer: the runs of one group (same task, method and schedule; only the seed
-differs) trained together by one :class:`fffb.method.BatchedFFFB`.
+differs) trained together by one batched agent (:class:`fffb.agent.BatchedAgent`, e.g.
+:class:`fffb.method.BatchedFFFB`).
 
-Each run is still its own run in the results store, written exactly as :func:`protocols.train.
-train_run` writes it (``spec.json``, ``episodes.parquet``, ``evals.parquet``, ``done``, the same
-run id and directory), with the same seeds: agent seed ``agent_seed(s)``, training episode i
-reset with ``episode_seed(s, i)``, evaluation episode k with ``eval_seed(s, k)``. Every run keeps
-its own env (and failure wrappers); an episode that ends resets that run alone, while the others
-go on. A run that reaches the next checkpoint / evaluation point, its last episode or diverges
-leaves the batch (its state is copied back into the group), so the batch only ever holds seeds
-that learn; once every run is at its point, the due evaluations run batched (deterministic
-acting of all their seeds at once, each on its own eval env) and the checkpoints are written
-per run, in the single-run format (``checkpoint.pt``: the seed's FFFBAgent state). A group
-therefore resumes from the same files as single runs do, and an interrupted group resumes to
-the identical result.
-"""
+Each run is still its own run in the results store, with its own seeds, envs, rows and files
+exactly as a single run has them (:mod:`protocols.run`). An episode that ends resets that run
+alone, while the others go on. A run that reaches the next checkpoint / evaluation point, its
+last episode or diverges leaves the batch (its state is copied back into the group), so the
+batch only ever holds seeds that learn; once every run is at its point, the due evaluations run
+batched (deterministic acting of all their seeds at once, each on its own eval env) and the
+checkpoints are written per run, in the single-seed agent's format. A group therefore resumes
+from the same files as single runs do, and an interrupted group resumes to the identical
+result."""
 
 from __future__ import annotations
 
@@ -27,25 +24,10 @@ import numpy as np
 import pandas as pd
 import torch
 
-import tasks
-from fffb.method import FFFBAgent
-from protocols import failures, methods, store
-from protocols.train import (
-    CHECKPOINT,
-    RunResult,
-    RunSpec,
-    StepMeans,
-    _eval_due,
-    _save_checkpoint,
-    _write_frames,
-    agent_seed,
-    episode_seed,
-    eval_seed,
-    keep_policy,
-    make_env,
-    record_session,
-    resume_point,
-)
+from fffb.agent import BatchedAgent
+from protocols import methods
+from protocols import run as run_mod
+from protocols.run import RunResult, RunSpec, StepMeans
 
 __all__ = ["group_key", "train_group"]
 
@@ -57,22 +39,12 @@ def group_key(spec: RunSpec) -> str:
     return json.dumps(identity, sort_keys=True, default=str)
 
 
-class _SeedView:
-    """One row of a group, as the ``agent`` that train._save_checkpoint expects."""
-
-    def __init__(self, core, i: int) -> None:
-        self.core, self.i = core, i
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.core.seed_state(self.i)
-
-
 def _next_stop(spec: RunSpec, episode: int, stop_after: int | None) -> int:
     """The next episode count after ``episode`` where the run must pause (evaluation,
     checkpoint, the end, or ``stop_after``)."""
     stops = [spec.episodes]
-    if spec.eval and spec.eval["episodes"] >= 1 and spec.eval["every"] > 0:
-        every = spec.eval["every"]
+    if spec.eval is not None and spec.eval.episodes >= 1 and spec.eval.every > 0:
+        every = spec.eval.every
         stops.append((episode // every + 1) * every)
     if spec.checkpoint_every:
         stops.append((episode // spec.checkpoint_every + 1) * spec.checkpoint_every)
@@ -101,13 +73,10 @@ def train_group(
     """Train the runs ``specs`` (one group: see :func:`group_key`) together; run i is written to
     ``run_dirs[i]`` as :func:`protocols.train.train_run` would write it. ``progress(i, row)``
     gets every episode row of run i; ``stop_after`` stops every run after that many episodes
-    (left without ``done``, as train_run's). The compiled element-wise kernels of
-    :mod:`fffb.fused` are used unless FFFB_FUSED=0 (or scalar kernels), whatever the number of
-    seeds, so that a seed's numbers do not depend on its group; ``spec.json`` records which
-    (:func:`protocols.train.computation`). ``should_stop``: as train_run's (each run of the
-    group stops at the end of its current episode)."""
-    from fffb import fused as fused_kernels
-
+    (left without ``done``, as train_run's). The method's kernels (``protocols.methods.kernels``)
+    are the same whatever the number of seeds, so that a seed's numbers do not depend on its
+    group; ``spec.json`` records which (:func:`protocols.run.computation`). ``should_stop``: as
+    train_run's (each run of the group stops at the end of its current episode)."""
     torch.set_num_threads(1)
     if len({group_key(s) for s in specs}) != 1:
         raise ValueError("train_group needs runs that differ only in their seed")
@@ -115,33 +84,26 @@ def train_group(
     if not methods.batchable(spec0.method):
         raise ValueError(f"method {spec0.method!r} has no seed-batched implementation")
     n = len(specs)
-    outs = [Path(d) for d in run_dirs]
-    for out, spec in zip(outs, specs, strict=True):
-        store.prepare_run_dir(out, spec.run_id)
+    outs = [run_mod.open_run(d, spec) for d, spec in zip(run_dirs, specs, strict=True)]
+    runs = [run_mod.resolve(spec) for spec in specs]
     # every run's checkpoint (or None) before anything is built: a stale run fails fast
-    checkpoints = [resume_point(out, spec) for out, spec in zip(outs, specs, strict=True)]
-    envs = [make_env(spec) for spec in specs]
-    fused = fused_kernels.enabled_by_default()  # for any N: see protocols.train.computation
-    core = methods.make_batched(spec0.method, envs[0].observation_space, envs[0].action_space,
-                                [agent_seed(s.seed) for s in specs], fused=fused,
-                                **spec0.overrides)  # fmt: skip
+    checkpoints = [run_mod.resume_point(out, run) for out, run in zip(outs, runs, strict=True)]
+    envs = [run_mod.make_env(spec) for spec in specs]
+    core: BatchedAgent = methods.make_batched(
+        spec0.method, envs[0].observation_space, envs[0].action_space,
+        [run_mod.agent_seed(s.seed) for s in specs], **runs[0].overrides,
+    )  # fmt: skip
     modes = methods.modes(spec0.method)
-    limit = {"max_episode_steps": spec0.max_episode_steps} if spec0.max_episode_steps else {}
-    eval_envs: list[dict[str, Any]] = []
-    for _ in specs:
-        eval_envs.append({f["name"]: failures.make(tasks.make(spec0.task, **limit), f["spec"],
-                                                   task=spec0.task)
-                          for f in (spec0.eval["failures"] if spec0.eval else [])})  # fmt: skip
+    eval_envs = [run_mod.make_eval_envs(spec) for spec in specs]
     rows: list[list[dict[str, Any]]] = [[] for _ in specs]
     eval_rows: list[list[dict[str, Any]]] = [[] for _ in specs]
     episode = [0] * n
     for i, (out, checkpoint) in enumerate(zip(outs, checkpoints, strict=True)):
         if checkpoint is not None:
-            state = torch.load(checkpoint, weights_only=True)
-            core.load_seed_state(i, state["agent"])
-            rows[i], eval_rows[i] = list(state["rows"]), list(state["eval_rows"])
-            episode[i] = int(state["episode"])
-        record_session(out, specs[i], episode[i])
+            saved = run_mod.load_checkpoint(checkpoint)
+            core.load_seed_state(i, saved.agent)
+            rows[i], eval_rows[i], episode[i] = saved.rows, saved.eval_rows, saved.episode
+        run_mod.record_session(out, runs[i], episode[i])
     finished = [False] * n  # done (or diverged): written and marked done
     stopped = [False] * n  # reached stop_after: left for a resume
     diverged = [False] * n
@@ -149,18 +111,13 @@ def train_group(
     results: list[RunResult | None] = [None] * n
 
     def finish(i: int) -> None:
-        envs[i].close()
-        for e in eval_envs[i].values():
-            e.close()
-        _write_frames(outs[i], rows[i], eval_rows[i])
+        run_mod.close_envs(envs[i], eval_envs[i])
+        policy = None
         if not diverged[i]:
-            keep_policy(outs[i], specs[i], episode[i], FFFBAgent, core.cfg, core.policy_state(i),
-                        envs[i])  # fmt: skip
-        (outs[i] / CHECKPOINT).unlink(missing_ok=True)
-        store.mark_done(outs[i])
+            policy = run_mod.policy_payload(specs[i], episode[i], core.agent_class, core.cfg,
+                                            core.policy_state(i), envs[i])  # fmt: skip
+        results[i] = run_mod.finish(outs[i], rows[i], eval_rows[i], policy)
         finished[i] = True
-        results[i] = RunResult(run_dir=outs[i], episodes=pd.DataFrame(rows[i]),
-                               diverged=diverged[i])  # fmt: skip
 
     for i in range(n):
         if stop_after is not None and episode[i] >= stop_after:
@@ -174,8 +131,8 @@ def train_group(
                      should_stop)  # fmt: skip
         interrupted = should_stop is not None and should_stop()
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
-        due = [i for i in active if not diverged[i]
-               and _eval_due(specs[i].eval, episode[i], specs[i].episodes)]  # fmt: skip
+        due = [i for i in active if not diverged[i] and specs[i].eval is not None
+               and specs[i].eval.due(episode[i], specs[i].episodes)]  # fmt: skip
         if due:
             _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes)
         for i in active:
@@ -185,16 +142,15 @@ def train_group(
                 continue
             every = specs[i].checkpoint_every
             if (every and trained % every == 0) or interrupted:
-                _save_checkpoint(outs[i], trained, _SeedView(core, i), rows[i], eval_rows[i])
+                run_mod.save_checkpoint(outs[i], trained, core.seed_state(i), rows[i],
+                                        eval_rows[i])  # fmt: skip
             if interrupted:
                 stopped[i], interrupted_at[i] = True, trained
             if stop_after is not None and trained >= stop_after:
                 stopped[i] = True
     for i in range(n):
         if results[i] is None:  # stopped early
-            envs[i].close()
-            for e in eval_envs[i].values():
-                e.close()
+            run_mod.close_envs(envs[i], eval_envs[i])
             results[i] = RunResult(run_dir=outs[i], episodes=pd.DataFrame(rows[i]),
                                    diverged=False, interrupted_at=interrupted_at[i])  # fmt: skip
     return results  # type: ignore[return-value]
@@ -203,8 +159,7 @@ def train_group(
 def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
                  should_stop=None) -> None:  # fmt: skip
     """Step the runs ``active`` (one batch of their seeds) until each reaches ``stops[i]``
-    episodes, diverges, or ends an episode after ``should_stop()`` turned True; episode rows as
-    train.run_episode + train_run build them."""
+    episodes, diverges, or ends an episode after ``should_stop()`` turned True."""
     batch = core.subset(active)
     members = list(active)  # run index of each batch row
     obs: list[np.ndarray] = []
@@ -213,7 +168,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
     def start(pos: int) -> None:
         i = members[pos]
         batch.reset(pos)
-        o, _ = envs[i].reset(seed=episode_seed(specs[i].seed, episode[i]))
+        o, _ = envs[i].reset(seed=run_mod.episode_seed(specs[i].seed, episode[i]))
         obs[pos] = o
         eps[pos] = _Episode(batch.sampled_metrics)
 
@@ -247,9 +202,8 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
         for pos in ended:
             i, ep = members[pos], eps[pos]
             div = ep.diverged or not bool(finite[pos])
-            row = {"episode": episode[i], "steps": ep.steps, "score": ep.score,
-                   **ep.means.means(),
-                   "wall_s": time.perf_counter() - ep.start, "diverged": div}  # fmt: skip
+            row = run_mod.episode_row(episode[i], ep.steps, ep.score, ep.means.means(),
+                                      time.perf_counter() - ep.start, div)  # fmt: skip
             rows[i].append(row)
             if progress is not None:
                 progress(i, row)
@@ -273,19 +227,20 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
 
 
 def _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes) -> None:
-    """train.evaluate for the runs ``due``, batched: per policy x failure x episode k, every
-    run's seed acts deterministically on its own env from ``eval_seed(s, k)``."""
+    """The evaluation of the runs ``due`` (``protocols.train.evaluate``), batched: per policy x
+    failure x episode k, every run's seed acts deterministically on its own env from
+    ``eval_seed(s, k)``."""
     batch = core.subset(due)
     schedule = specs[due[0]].eval
     n = len(due)
-    for policy in schedule["policies"]:
+    for policy in schedule.policies:
         if policy not in modes:
             continue
-        for failure in schedule["failures"]:
-            name = failure["name"]
-            for k in range(schedule["episodes"]):
+        for failure in schedule.failures:
+            name = failure.name
+            for k in range(schedule.episodes):
                 batch.reset()
-                seeds = [eval_seed(specs[i].seed, k) for i in due]
+                seeds = [run_mod.eval_seed(specs[i].seed, k) for i in due]
                 obs = [eval_envs[i][name].reset(seed=s)[0] for i, s in zip(due, seeds, strict=True)]
                 score, steps, active = [0.0] * n, [0] * n, [0] * n
                 live = np.ones(n, dtype=bool)
@@ -300,9 +255,7 @@ def _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes) -> N
                         if term or trunc:
                             live[pos] = False
                 for pos, i in enumerate(due):
-                    eval_rows[i].append({
-                        "episode_trained": episode[i], "policy": policy, "failure": name,
-                        "eval_seed": seeds[pos], "score": score[pos], "steps": steps[pos],
-                        "failure_fraction": active[pos] / steps[pos],
-                    })  # fmt: skip
+                    row = run_mod.eval_row(episode[i], policy, name, seeds[pos], score[pos],
+                                           steps[pos], active[pos])  # fmt: skip
+                    eval_rows[i].append(row)
     core.assign(due, batch)

@@ -2,7 +2,7 @@
 
 Each run's policies (composed, fb, ff, those its method has) are evaluated deterministically under
 each failure on the same paired reset seeds (by default the run's own evaluation seeds,
-:func:`protocols.train.eval_seed`, so ``none`` repeats the protocol's final clean evaluation), so
+:func:`protocols.run.eval_seed`, so ``none`` repeats the protocol's final clean evaluation), so
 every policy meets the same failure traces. The rows go to the run's ``evals-extra.parquet``,
 never into the protocol's ``evals.parquet``: an evaluation the protocol did not declare stays
 apart from the ones it did. Evaluating the same (policy, failure, seed) again replaces its rows.
@@ -107,7 +107,8 @@ def evaluate_run(run_dir: Path, chosen: list[Failure], policies: list[str], epis
     """Evaluate one finished run's policy under ``chosen`` and merge the rows into its
     ``evals-extra.parquet``; returns the new rows."""
     import tasks
-    from protocols.train import eval_seed, run_episode
+    from protocols.run import eval_seed
+    from protocols.train import run_episode
 
     run_dir = Path(run_dir)
     run = json.loads((run_dir / store.SPEC).read_text())["run"]

@@ -2,9 +2,9 @@
 
 Registered here: ``fffb`` (the paper's method) and its ablations ``fffb-no-reg`` (beta_a = 0),
 ``fffb-sum`` (composed action a_FB + a_FF), ``fffb-full-graph`` (eta = 1) and ``fffb-mse-value``
-(eq. 2 value loss). Baselines register themselves through the same :func:`register` call when
-the ``baselines`` package is imported; the registry imports it lazily, on the first query, so
-``import protocols.methods`` stays cheap and there is no import cycle.
+(eq. 2 value loss), and the baselines of the ``baselines`` package (``actor-critic``,
+``time-augmented``, ``lstm``). A plugin (a protocol's ``imports``) adds its own methods with
+:func:`register` or :func:`register_variant`.
 
 >>> import numpy as np
 >>> from gymnasium.spaces import Box
@@ -16,7 +16,6 @@ the ``baselines`` package is imported; the registry imports it lazily, on the fi
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import types
 import typing
@@ -26,6 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from baselines import (
+    ActorCriticAgent,
+    ActorCriticConfig,
+    LSTMAgent,
+    LSTMConfig,
+    TimeAugmentedAgent,
+    TimeAugmentedConfig,
+)
 from fffb import Agent, FFFBAgent, FFFBConfig
 
 __all__ = [
@@ -34,6 +41,7 @@ __all__ = [
     "check_overrides",
     "config_fields",
     "describe",
+    "kernels",
     "make",
     "make_batched",
     "modes",
@@ -59,7 +67,6 @@ class MethodSpec:
 
 
 _REGISTRY: dict[str, MethodSpec] = {}
-_PLUGINS_LOADED = False
 
 
 def register(
@@ -91,21 +98,7 @@ def register(
     return spec
 
 
-def _load_plugins() -> None:
-    """Import ``baselines`` once (it registers its methods); absent package -> nothing to load."""
-    global _PLUGINS_LOADED
-    if _PLUGINS_LOADED:
-        return
-    _PLUGINS_LOADED = True
-    try:
-        importlib.import_module("baselines")
-    except ModuleNotFoundError as err:
-        if err.name != "baselines":
-            raise
-
-
 def _spec(name: str) -> MethodSpec:
-    _load_plugins()
     if name not in _REGISTRY:
         raise ValueError(f"unknown method {name!r}; valid methods: {sorted(_REGISTRY)}")
     return _REGISTRY[name]
@@ -180,7 +173,6 @@ def _describe(hint: Any) -> str:
 
 def names() -> list[str]:
     """Registered method names, sorted."""
-    _load_plugins()
     return sorted(_REGISTRY)
 
 
@@ -281,11 +273,20 @@ def batchable(name: str) -> bool:
     return spec.factory is _fffb_factory
 
 
-def make_batched(
-    name: str, observation_space: Any, action_space: Any, seeds, fused: bool = False, **overrides
-):
+def kernels(name: str) -> str:
+    """The kernels a run of ``name`` is computed with: ``fused`` (:mod:`fffb.fused`, the
+    batchable method's element-wise passes compiled, unless FFFB_FUSED=0 or scalar ATen
+    kernels) or ``eager``; the same for a seed alone and in a group of any size."""
+    from fffb import fused
+
+    return "fused" if batchable(name) and fused.enabled_by_default() else "eager"
+
+
+def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
+                 fused: bool | None = None, **overrides):  # fmt: skip
     """A :class:`fffb.method.BatchedFFFB` of ``seeds`` for a batchable method (row i behaves as
-    ``make(name, ..., seed=seeds[i], **overrides)``; ``fused``: see fffb.fused)."""
+    ``make(name, ..., seed=seeds[i], **overrides)``; ``fused``: see fffb.fused, None:
+    :func:`kernels`'s choice)."""
     from fffb.method import BatchedFFFB
 
     spec = _spec(name)
@@ -295,6 +296,8 @@ def make_batched(
     low, high = np.asarray(action_space.low), np.asarray(action_space.high)
     obs_size = int(np.prod(observation_space.shape))
     config = FFFBConfig(**{**spec.defaults, **overrides})
+    if fused is None:
+        fused = kernels(name) == "fused"
     return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused)
 
 
@@ -313,3 +316,24 @@ for _name, _description, _defaults in (
     ("fffb-mse-value", "ablation: value loss 0.5 delta^2 (eq. 2)", {"value_loss": "mse"}),
 ):
     register_variant(_name, _description, **_defaults)
+
+
+def _baseline_factory(agent_class: type, config_class: type) -> Factory:
+    def factory(observation_size, action_low, action_high, seed, **overrides) -> Agent:
+        return agent_class(observation_size, action_low, action_high, seed,
+                           config_class(**overrides))  # fmt: skip
+
+    factory.__name__ = f"make_{agent_class.__name__}"
+    return factory
+
+
+for _name, _agent, _config, _description in (
+    ("actor-critic", ActorCriticAgent, ActorCriticConfig,
+     "baseline: online actor-critic, Student-t pi(a|s) and V(s) (section 2.1, eq. 1-3)"),
+    ("time-augmented", TimeAugmentedAgent, TimeAugmentedConfig,
+     "baseline: actor-critic with the elapsed time t / T_max in the state (Musial et al.)"),
+    ("lstm", LSTMAgent, LSTMConfig,
+     "baseline: recurrent actor-critic, LSTM over (s, previous a), truncated BPTT"),
+):  # fmt: skip
+    register(_name, _baseline_factory(_agent, _config), modes=_agent.modes,
+             description=_description, config_class=_config)  # fmt: skip

@@ -64,7 +64,7 @@ def rollout(
     ``seed``). Frames are taken every ``every`` steps, or at the steps ``at`` only; ``name``
     labels the failure (default: the preset's name, or the spec as JSON)."""
     import tasks
-    from protocols.train import eval_seed
+    from protocols.run import eval_seed
 
     run_dir = Path(run_dir)
     run = json.loads((run_dir / store.SPEC).read_text())["run"]

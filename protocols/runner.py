@@ -36,8 +36,9 @@ import numpy as np
 
 from protocols import store
 from protocols.interrupt import stop_on_signals
+from protocols.run import RunSpec
 from protocols.spec import Protocol
-from protocols.train import RunSpec, train_run
+from protocols.train import train_run
 
 __all__ = [
     "PlannedRun",
@@ -100,7 +101,7 @@ def expand(protocol: Protocol, out: Path) -> list[PlannedRun]:
                     overrides=dict(protocol.overrides.get(method, {})),
                     train_failure=protocol.train_failure,
                     max_episode_steps=protocol.max_episode_steps,
-                    eval=protocol.eval.to_dict() if protocol.eval.episodes else None,
+                    eval=protocol.eval if protocol.eval.episodes else None,
                     checkpoint_every=protocol.checkpoint_every,
                 )
                 planned.append(PlannedRun(spec, root / spec.run_id, protocol.imports))
@@ -399,13 +400,13 @@ def run(
 
 def _refuse_stale(planned: list[PlannedRun]) -> None:
     """Stop before anything runs if a stored run (done or resumable) was trained under another
-    method configuration than the one its spec builds now (see ``protocols.train.check_config``)."""
-    from protocols.train import StaleRunError, check_config
+    method configuration than the one its spec builds now (see ``protocols.run.check_config``)."""
+    from protocols.run import StaleRunError, check_config, resolve
 
     stale = []
     for p in planned:
         try:
-            check_config(p.run_dir, p.spec)
+            check_config(p.run_dir, resolve(p.spec))
         except StaleRunError as err:
             stale.append(str(err))
     if stale:

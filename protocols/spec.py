@@ -59,6 +59,7 @@ import importlib.util
 import json
 import sys
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,12 +130,33 @@ class EvalSpec:
     failures: tuple[FailureEntry, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
+        """The schedule as ``spec.json`` records it (and the run id hashes it)."""
         return {
             "every": self.every,
             "episodes": self.episodes,
             "policies": list(self.policies),
             "failures": [{"name": f.name, "spec": f.spec} for f in self.failures],
         }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> EvalSpec:
+        """The inverse of :meth:`to_dict` (each failure's spec is kept as given: the run id
+        hashes it as it is)."""
+        unknown = set(d) - {"every", "episodes", "policies", "failures"}
+        if unknown:
+            raise ValueError(f"unknown evaluation key(s) {sorted(unknown)}; valid: every, "
+                             "episodes, policies, failures")  # fmt: skip
+        entries = tuple(FailureEntry(name=str(f["name"]), spec=f["spec"])
+                        for f in d.get("failures", ()))  # fmt: skip
+        return cls(every=int(d.get("every", 0)), episodes=int(d.get("episodes", 5)),
+                   policies=tuple(d.get("policies", ("composed",))), failures=entries)  # fmt: skip
+
+    def due(self, trained: int, total: int) -> bool:
+        """Is an evaluation due after ``trained`` of ``total`` training episodes? Every ``every``
+        episodes (0: never) and at the end; never when ``episodes`` is 0."""
+        if self.episodes < 1:
+            return False
+        return trained == total or (self.every > 0 and trained % self.every == 0)
 
 
 @dataclass(frozen=True, kw_only=True)

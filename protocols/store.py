@@ -28,9 +28,14 @@ from typing import Any
 import pandas as pd
 
 __all__ = [
+    "CHECKPOINT",
     "DONE",
     "EPISODES",
+    "ERROR",
     "EVALS",
+    "EVALS_EXTRA",
+    "POLICY",
+    "PROTOCOL",
     "SPEC",
     "Results",
     "RunDirError",
@@ -53,8 +58,10 @@ EPISODES = "episodes.parquet"
 EVALS = "evals.parquet"
 EVALS_EXTRA = "evals-extra.parquet"  # evaluations after training (protocols.evaluate)
 DONE = "done"
-ERROR = "error.json"
+ERROR = "error.json"  # a run that raised: the error and its traceback (protocols.runner)
 POLICY = "policy.pt"  # a finished run's trained policy (protocols.policy)
+CHECKPOINT = "checkpoint.pt"  # an unfinished run's agent and rows so far (protocols.run)
+PROTOCOL = "protocol.json"  # a protocol directory's protocol, as run (fffb run)
 
 #: the distributions whose versions every spec records
 _PACKAGES = (
@@ -230,9 +237,9 @@ def export_finished(source: Path, dest: Path, *, policies: bool = False) -> list
             if (run_dir / name).exists():
                 shutil.copy2(run_dir / name, target / name)
         copied.append(target)
-    if (source / "protocol.json").exists():
+    if (source / PROTOCOL).exists():
         dest.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(source / "protocol.json", dest / "protocol.json")
+        shutil.copy2(source / PROTOCOL, dest / PROTOCOL)
     return copied
 
 

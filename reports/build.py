@@ -116,7 +116,7 @@ def _runs_status(w: _Writer, s: Section) -> None:
              "score per training episode of each run not done yet, as saved so far.")  # fmt: skip
     for _, run in runs[runs["status"] != "done"].iterrows() if len(runs) else []:
         detail = f"{run['episodes_done']} of {run.get('episodes', '?')} episodes recorded"
-        err = Path(run["path"]) / "error.json"
+        err = Path(run["path"]) / store.ERROR
         if err.exists():
             detail += ": " + json.loads(err.read_text()).get("error", "")
         w.add(
@@ -385,7 +385,7 @@ def resumed_line(specs: list[dict]) -> str | None:
     keys = ("git_commit", "versions", "python", "platform", "config")
     changed = Counter(
         k for sp, r in records for k in keys if k in sp and k in r and sp[k] != r[k]
-    )  # a key the first session did not record (config, before a697a83) is not a change
+    )  # a key the first session did not record (older stores lack config) is not a change
     span = (
         f"{min(episodes)}" if min(episodes) == max(episodes) else f"{min(episodes)}-{max(episodes)}"
     )

@@ -28,7 +28,7 @@ from reports import metrics
 
 __all__ = ["PROTOCOL", "Section", "curves", "find_sections", "load_section", "order_key"]
 
-PROTOCOL = "protocol.json"
+PROTOCOL = store.PROTOCOL
 
 
 @dataclass

@@ -56,7 +56,7 @@ def _done(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
     done = res.runs[res.runs["status"] == "done"]
     episodes = res.episodes[res.episodes["run_id"].isin(done["run_id"])]
     order = list(dict.fromkeys(done["method"]))
-    stored = Path(results_dir) / "protocol.json"
+    stored = Path(results_dir) / store.PROTOCOL
     if stored.exists():  # the protocol's order of its methods
         listed = json.loads(stored.read_text()).get("protocol", {}).get("methods", [])
         order = [m for m in listed if m in order] + [m for m in order if m not in listed]

@@ -14,7 +14,8 @@ from gymnasium.spaces import Box
 import tasks
 from baselines import ActorCriticAgent, LSTMAgent, TimeAugmentedAgent
 from protocols import methods
-from protocols.train import RunSpec, method_overrides, run_episode, train_run
+from protocols.run import RunSpec, method_overrides
+from protocols.train import run_episode, train_run
 
 OBS, ACT = Box(-np.inf, np.inf, (5,), np.float32), Box(-1.0, 1.0, (1,), np.float32)
 BASELINES = ["actor-critic", "time-augmented", "lstm"]

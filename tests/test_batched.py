@@ -287,7 +287,7 @@ def test_seed_state_moves_between_batch_and_single_agent():
 
 # ---------------------------------------------------------------- the batched trainer and runner
 def _spec(seed, **kw):
-    from protocols.train import RunSpec
+    from protocols.run import RunSpec
 
     base = dict(task="cartpole-bullet", method="fffb", seed=seed, episodes=5, max_episode_steps=40,
                 checkpoint_every=2,

@@ -13,7 +13,8 @@ import pytest
 
 from fffb import FFFBAgent, FFFBConfig
 from protocols import methods, store
-from protocols.train import RunSpec, train_run
+from protocols.run import RunSpec
+from protocols.train import train_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

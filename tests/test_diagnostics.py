@@ -8,7 +8,7 @@ import pytest
 
 from fffb import FFFBAgent, FFFBConfig
 from fffb.method import DIAGNOSE_EVERY, DIAGNOSTICS, SAMPLED
-from protocols.train import StepMeans
+from protocols.run import StepMeans
 
 LOW, HIGH = np.array([-2.0], dtype=np.float32), np.array([3.0], dtype=np.float32)
 SMALL = dict(hidden_sizes=(16, 16), esn_units=12, esn_layers=2)

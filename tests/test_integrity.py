@@ -16,7 +16,8 @@ import pandas as pd
 import pytest
 
 from protocols import methods, store
-from protocols.train import RunSpec, computation, train_run
+from protocols.run import RunSpec, computation
+from protocols.train import train_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = {"task": "cartpole-bullet", "episodes": 2, "max_episode_steps": 15}

@@ -6,6 +6,7 @@ import torch
 
 from fffb import Agent, FFFBAgent, FFFBConfig
 from fffb import distributions as dist
+from fffb.agent import squash_action
 
 LOW, HIGH = np.array([-2.0], dtype=np.float32), np.array([3.0], dtype=np.float32)
 SMALL = dict(hidden_sizes=(16, 16), esn_units=12, esn_layers=2)
@@ -18,6 +19,17 @@ def make(seed=0, obs=5, low=LOW, high=HIGH, **cfg):
 def toy_obs(t, size=5):
     """A deterministic toy observation stream."""
     return np.sin(0.1 * t + np.arange(size)).astype(np.float32)
+
+
+def as_input(obs):
+    """An observation as the networks take it: a float32 row."""
+    return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, -1))
+
+
+def to_env(agent, a):
+    """Unbounded actions squashed into the agent's bounds, as its act does."""
+    return squash_action(a.double().numpy().reshape(-1), agent.action_low, agent.action_high,
+                         agent.cfg.action_squash, agent.action_dtype)  # fmt: skip
 
 
 def run(agent, steps, start=0, reset_every=50, episode_seed=None):
@@ -94,23 +106,26 @@ def test_ff_policy_ignores_observations_but_follows_action_history():
 
 
 def test_deterministic_composed_uses_the_larger_weight_component():
-    agent = make(seed=1)
     obs = toy_obs(0)
-    with torch.no_grad():
-        fb = agent.nets.fb(agent._obs(obs))
-        ff = agent.nets.ff(agent.nets.esn_a.features(agent.ha))
-        w = agent._ratio(fb, ff)[0].item()
-        expected = agent._to_env(fb.loc if w >= 0.5 else ff.loc)
-    np.testing.assert_array_equal(agent.act(obs, deterministic=True), expected)
+    winners = set()
+    for seed in range(8):
+        agent = make(seed=seed)
+        composed = agent.act(obs, deterministic=True)
+        winners.add("fb" if agent.last_w >= 0.5 else "ff")
+        fb = make(seed=seed).act(obs, mode="fb", deterministic=True)
+        ff = make(seed=seed).act(obs, mode="ff", deterministic=True)
+        assert not np.array_equal(fb, ff)
+        np.testing.assert_array_equal(composed, fb if agent.last_w >= 0.5 else ff)
+    assert winners == {"fb", "ff"}  # both cases are checked
 
 
 def test_sum_composition_adds_the_two_actions():
     agent = make(seed=1, composition="sum", action_squash="clip", dof=3.0)
     obs = toy_obs(0)
     with torch.no_grad():
-        fb = agent.nets.fb(agent._obs(obs))
+        fb = agent.nets.fb(as_input(obs))
         ff = agent.nets.ff(agent.nets.esn_a.features(agent.ha))
-        expected = agent._to_env(fb.loc + ff.loc)
+        expected = to_env(agent, fb.loc + ff.loc)
     np.testing.assert_array_equal(agent.act(obs, deterministic=True), expected)
     a = agent.act(toy_obs(1))
     m = agent.observe(toy_obs(1), a, 1.0, toy_obs(2), False, False)
@@ -119,7 +134,7 @@ def test_sum_composition_adds_the_two_actions():
 
 def test_regularizer_alone_moves_ff_toward_fb():
     agent = make(seed=2)
-    s = agent._obs(toy_obs(0))
+    s = as_input(toy_obs(0))
     ha = agent.nets.esn_a.features(agent.ha)
     opt = torch.optim.SGD(agent.nets.ff.parameters(), lr=0.05)
     gen = torch.Generator().manual_seed(0)
@@ -271,7 +286,7 @@ def test_unbounded_actions_pass_through():
     agent = make(low=np.array([-np.inf]), high=np.array([np.inf]))
     a = agent.act(toy_obs(0), mode="fb", deterministic=True)
     with torch.no_grad():
-        loc = agent.nets.fb(agent._obs(toy_obs(0))).loc
+        loc = agent.nets.fb(as_input(toy_obs(0))).loc
     assert a[0] == pytest.approx(loc.item(), rel=1e-6)
 
 

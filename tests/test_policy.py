@@ -13,7 +13,9 @@ import pytest
 import torch
 
 from protocols import methods, policy, store
-from protocols.train import CHECKPOINT, RunSpec, agent_seed, make_env, method_overrides, train_run
+from protocols.run import RunSpec, agent_seed, make_env, method_overrides
+from protocols.store import CHECKPOINT
+from protocols.train import train_run
 
 SHORT = {"task": "cartpole-bullet", "max_episode_steps": 15}
 

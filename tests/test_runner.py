@@ -16,7 +16,8 @@ import pandas as pd
 import pytest
 
 from protocols import runner, spec, store
-from protocols.train import RunSpec, train_run
+from protocols.run import RunSpec
+from protocols.train import train_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "protocols" / "smoke.toml"
@@ -219,7 +220,7 @@ def test_a_run_stored_under_another_default_is_refused(tmp_path):
     default changed must not pass it off as this code's run, neither skipped as done nor resumed
     from its checkpoint."""
     from fffb import FFFBConfig
-    from protocols.train import StaleRunError
+    from protocols.run import StaleRunError
 
     kwargs = dict(task="cartpole-bullet", method="fffb", seed=1, episodes=4, max_episode_steps=20,
                   checkpoint_every=2)  # fmt: skip
