@@ -26,8 +26,8 @@ Model (each choice is a documented interpretation; the paper gives none of these
   episode): the controller and the observation use ``theta_meas = theta + zero_offset``, so the
   body holds a small constant curvature (0.08 rad summed over the joints) and every constant
   stiffness drifts sideways, the stiffest most, while a stiffness modulated with the CPG phase
-  can cancel it (measured below, ``tasks.snake_search``). Without the offset the drift is
-  0.00-0.02 m for every constant.
+  can cancel it (``docs/tasks/snake.md``). Without the offset the drift is 0.00-0.02 m for
+  every constant.
 * **CPG** (eqs. 33-34). The printed eq. 33 has no sine and is unstable taken literally; we use
   Cohen's standard chain ``dzeta_i = u_r + sum_{j = i +- 1} alpha sin(zeta_j - zeta_i -+ u_eta)``
   with ``theta_ref_i = u_A sin(zeta_i)`` (alpha = 2, u_r = 10, u_eta = 1, u_A = pi/4,
@@ -50,28 +50,27 @@ Model (each choice is a documented interpretation; the paper gives none of these
   The reward ``-|y|`` uses the true head position, never the (possibly corrupted) observation.
   The simulated snake is fast (about 0.6 m/s): an episode reaches the goal in 250-370 steps,
   so the paper's 2000-step limit is a bound that is not reached.
+* **Variation between episodes** (options, all off by default; the registered task uses
+  none of them). With the defaults the only thing that differs between episodes is the CPG
+  phase (and the stiffness noise), so the drift is nearly the same every episode and an
+  open-loop stiffness profile can cancel it. For studying when the marker is needed:
+  ``zero_offset_spread`` adds a per-episode offset, uniform in ``+-spread`` rad and common to
+  every joint, to ``zero_offset`` (the robot recalibrated, or its cables pulling differently,
+  each run); ``heading_spread`` turns the straight start body by a per-episode yaw, uniform
+  in ``+-spread`` rad, about the head (the robot set down by hand); ``mu_lateral_asymmetry``
+  ``a`` makes skidding toward a segment's left cost ``(1 + a) mu_lateral`` and toward its
+  right ``(1 - a) mu_lateral`` (a floor or casters that favour one side). The per-episode
+  draws come after the CPG phase and only when a spread is > 0, so the default episodes are
+  unchanged; ``info`` reports ``zero_offset`` and ``initial_yaw``.
 
-Measured (``python -m tasks.snake_search --rollouts 300 --seed 0``, 10 evaluation episodes):
-every constant stiffness drifts sideways, the stiffest most; a CEM-searched stiffness profile
-locked to the CPG phase steers straight:
-
-=====================  ==============  ===========  =====
-policy                 score (return)  final |y|    steps
-=====================  ==============  ===========  =====
-k = 0                  -47.6 +- 1.4    0.48 m       368
-k = 0.25 (best const)  -45.3 +- 3.4    0.51 m       278
-k = 0.5                -50.4 +- 10.0   0.64 m       258
-k = 0.75               -47.8 +- 12.8   0.61 m       251
-k = 1                  -49.6 +- 12.7   0.65 m       248
-searched profile       -18.7 +- 3.8    0.27 m       270
-=====================  ==============  ===========  =====
-
-With ``--seed 1`` / ``--seed 2`` the search gives -21.7 (0.21 m) / -15.9 (0.10 m) against best
-constants -46.1 / -42.5. Uniform random actions score -49.9 +- 17.8 (0.63 m).
-
-Success rule: mean return of the final 10 episodes >= -20: far above every constant (-45; best
-single constant episode -32) and random actions (-50), at the level of the open-loop profiles the
-search finds (-16 to -22); a feedback policy, which sees ``y``, can do better.
+What the code does: ``SnakeEnv`` builds the body in pybullet at every reset, runs the CPG and
+the actuator law at every control step, applies the casters at every physics step, and
+returns the observation, ``-|y|`` and the field's termination rules; ``make_snake`` adds the
+time limit; the module registers the task ``snake`` with its success rule and the marker
+failure presets. The measurements behind the model and the success rule (constant and
+searched stiffness, open loop against y-feedback, the options above) and the commands that
+produce them are in ``docs/tasks/snake.md``; the yardstick controllers are in
+``protocols.snake_search``.
 """
 
 from __future__ import annotations
@@ -135,6 +134,9 @@ class SnakeEnv(gym.Env):
         k_lag: float = 0.1,  # s, first-order lag of the stiffness
         k_noise: float = 0.01,  # std of the observed stiffness around the actual one
         zero_offset: float | tuple[float, ...] = 0.01,  # rad, encoder calibration error
+        zero_offset_spread: float = 0.0,  # rad, per-episode common offset, uniform +-spread
+        mu_lateral_asymmetry: float = 0.0,  # skid friction x (1 +- a) toward the left / right
+        heading_spread: float = 0.0,  # rad, per-episode initial yaw, uniform +-spread
         # CPG, eqs. 33-34
         alpha: float = 2.0,  # alpha
         u_r: float = 10.0,  # u^r, rad/s
@@ -156,6 +158,13 @@ class SnakeEnv(gym.Env):
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps!r}")
         if physics_substeps < 1:
             raise ValueError(f"physics_substeps must be >= 1, got {physics_substeps!r}")
+        if zero_offset_spread < 0.0 or heading_spread < 0.0:
+            raise ValueError(
+                f"spreads must be >= 0, got zero_offset_spread={zero_offset_spread!r}, "
+                f"heading_spread={heading_spread!r}"
+            )
+        if not -1.0 <= mu_lateral_asymmetry <= 1.0:
+            raise ValueError(f"need |mu_lateral_asymmetry| <= 1, got {mu_lateral_asymmetry!r}")
         if not 0.0 <= stiffness_min <= stiffness_max:
             raise ValueError(
                 f"need 0 <= stiffness_min <= stiffness_max, got {stiffness_min!r}, "
@@ -175,6 +184,9 @@ class SnakeEnv(gym.Env):
         self.k_lag = k_lag
         self.k_noise = k_noise
         self.zero_offset = np.broadcast_to(np.asarray(zero_offset, dtype=float), (N_JOINTS,)).copy()
+        self.zero_offset_spread = float(zero_offset_spread)
+        self.mu_lateral_asymmetry = float(mu_lateral_asymmetry)
+        self.heading_spread = float(heading_spread)
         self.alpha = alpha
         self.u_r = u_r
         self.u_eta = u_eta
@@ -198,6 +210,9 @@ class SnakeEnv(gym.Env):
         self._k = np.full(N_JOINTS, 0.5)
         self._tau = np.zeros(N_JOINTS)
         self._head = (0.0, 0.0)
+        # this episode's encoder offset and initial yaw (the spreads draw them at reset)
+        self._offset = self.zero_offset.copy()
+        self._yaw0 = 0.0
 
     # ---- world ----------------------------------------------------------------------------
 
@@ -218,10 +233,18 @@ class SnakeEnv(gym.Env):
         ell = self.segment_length
         # base = segment 0 (tail) centred at x = -8 L; each joint frame sits at the front end
         # of the segment behind it, each following segment's centre half a length ahead.
+        # With an initial yaw the straight body is turned about the head (kept at the origin).
+        base_position = [-N_JOINTS * ell, 0.0, 0.0]
+        base_orientation = [0.0, 0.0, 0.0, 1.0]
+        if self._yaw0 != 0.0:
+            yaw = self._yaw0
+            base_position = [-N_JOINTS * ell * math.cos(yaw), -N_JOINTS * ell * math.sin(yaw), 0.0]
+            base_orientation = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
         self._body = c.createMultiBody(
             baseMass=self.segment_mass,
             baseCollisionShapeIndex=shape,
-            basePosition=[-N_JOINTS * ell, 0.0, 0.0],
+            basePosition=base_position,
+            baseOrientation=base_orientation,
             linkMasses=[self.segment_mass] * N_JOINTS,
             linkCollisionShapeIndices=[shape] * N_JOINTS,
             linkVisualShapeIndices=[-1] * N_JOINTS,
@@ -257,6 +280,7 @@ class SnakeEnv(gym.Env):
             segments.append((s[0], s[1], s[6]))
         f_axial = self.mu_axial * self.segment_mass * _GRAVITY
         f_lateral = self.mu_lateral * self.segment_mass * _GRAVITY
+        asym = self.mu_lateral_asymmetry
         inv_eps = 1.0 / self.v_eps
         # the base is index -1, links 0..7
         for index, (p, q, v) in enumerate(segments, start=-1):
@@ -270,6 +294,8 @@ class SnakeEnv(gym.Env):
             v_lateral = -v[0] * ey + v[1] * ex
             fa = -f_axial * math.tanh(v_axial * inv_eps)
             fl = -f_lateral * math.tanh(v_lateral * inv_eps)
+            if asym != 0.0:  # skidding toward the segment's left (+) costs (1 + asym)
+                fl *= 1.0 + asym if v_lateral > 0.0 else 1.0 - asym
             force = [fa * ex - fl * ey, fa * ey + fl * ex, 0.0]
             c.applyExternalForce(body, index, force, p, pybullet.WORLD_FRAME)
 
@@ -283,10 +309,19 @@ class SnakeEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        self._build()
-        self._steps = 0
         # phase-locked CPG (zeta_{i+1} - zeta_i = u_eta) with a random phase per episode
         phi = self.np_random.uniform(0.0, 2.0 * math.pi)
+        # the per-episode draws come after phi (and only when enabled), so the default
+        # episodes are unchanged
+        self._offset = self.zero_offset.copy()
+        if self.zero_offset_spread > 0.0:
+            spread = self.zero_offset_spread
+            self._offset = self._offset + self.np_random.uniform(-spread, spread)
+        self._yaw0 = 0.0
+        if self.heading_spread > 0.0:
+            self._yaw0 = float(self.np_random.uniform(-self.heading_spread, self.heading_spread))
+        self._build()
+        self._steps = 0
         self._zeta = phi + self.u_eta * np.arange(N_JOINTS)
         self._k = np.full(N_JOINTS, 0.5)
         self._tau = np.zeros(N_JOINTS)
@@ -316,7 +351,7 @@ class SnakeEnv(gym.Env):
         c = self._client
         for _ in range(self.physics_substeps):
             theta, theta_dot = self._read_joints()
-            tau = gain * (theta_ref - (theta + self.zero_offset)) - self.damping * theta_dot
+            tau = gain * (theta_ref - (theta + self._offset)) - self.damping * theta_dot
             tau = np.clip(tau, -self.tau_max, self.tau_max)
             c.setJointMotorControlArray(
                 self._body, self._joints, pybullet.TORQUE_CONTROL, forces=tau.tolist()
@@ -344,7 +379,7 @@ class SnakeEnv(gym.Env):
         k_measured = self._k + self.k_noise * self.np_random.standard_normal(N_JOINTS)
         return np.concatenate(
             [
-                theta + self.zero_offset,  # the encoder reading
+                theta + self._offset,  # the encoder reading
                 theta_dot,
                 self._tau,
                 np.clip(k_measured, 0.0, 1.0),
@@ -357,6 +392,8 @@ class SnakeEnv(gym.Env):
             "cpg_phase": np.mod(self._zeta, 2.0 * math.pi),
             "head_xy": np.array(self._head),
             "stiffness": self._k.copy(),
+            "zero_offset": self._offset.copy(),
+            "initial_yaw": self._yaw0,
         }
 
     #: the top view's scale (pixels per metre) and the field it shows (x from, x to, half width)

@@ -1,5 +1,6 @@
-"""The snake task (issue 7): conformance, determinism, reward and termination rules, and the
-properties that make it meaningful (constant max stiffness drifts; the occlusion region is hit)."""
+"""The snake task: conformance, determinism, reward and termination rules, and the
+properties that make it meaningful (constant max stiffness drifts; the occlusion region is hit);
+the options for the feedback study and the yardstick controllers."""
 
 from __future__ import annotations
 
@@ -8,8 +9,16 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import tasks
+from protocols.snake_search import (
+    SteerPolicy,
+    compare,
+    constant_policy,
+    evaluate,
+    main,
+    table,
+    verdict,
+)
 from tasks.snake import SNAKE_LABELS, SnakeEnv, make_snake
-from tasks.snake_search import constant_policy, evaluate
 
 
 def test_check_env():
@@ -175,3 +184,171 @@ def test_failure_presets_are_plain_data():
     for preset in presets.values():
         assert preset["mode"] in {"occlusion", "delay"}
         assert set(preset.get("dims", [])) <= set(SNAKE_LABELS)
+
+
+# ---- options for the feedback study and the yardstick controllers ------------------
+
+
+def _head_after(env, steps: int, seed: int, policy=None):
+    obs, info = env.reset(seed=seed)
+    for _ in range(steps):
+        action = policy(obs, info) if policy else np.zeros(8, np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        assert not (terminated or truncated)
+    return info
+
+
+def test_default_draws_no_episode_variation():
+    env = SnakeEnv()
+    _, info = env.reset(seed=4)
+    np.testing.assert_array_equal(info["zero_offset"], np.full(8, 0.01))
+    assert info["initial_yaw"] == 0.0
+    # the spreads draw after the CPG phase: the same seed gives the same phase with them on
+    varied = SnakeEnv(zero_offset_spread=0.02, heading_spread=0.1)
+    _, varied_info = varied.reset(seed=4)
+    np.testing.assert_array_equal(varied_info["cpg_phase"], info["cpg_phase"])
+    assert varied_info["initial_yaw"] != 0.0
+    env.close()
+    varied.close()
+
+
+def test_zero_offset_spread_is_per_episode_and_common():
+    env = SnakeEnv(zero_offset_spread=0.02)
+    offsets = []
+    for seed in range(6):
+        obs, info = env.reset(seed=seed)
+        offset = info["zero_offset"]
+        assert np.all(offset == offset[0])  # common to every joint
+        assert -0.01 <= offset[0] <= 0.03
+        np.testing.assert_allclose(obs[0:8], offset, atol=1e-6)  # the encoder reads it at rest
+        offsets.append(offset[0])
+    assert np.ptp(offsets) > 0.01  # it varies between episodes
+    _, again = env.reset(seed=2)
+    assert again["zero_offset"][0] == offsets[2]  # and is seeded
+    env.close()
+
+
+def test_heading_spread_turns_the_start_body_about_the_head():
+    env = SnakeEnv(heading_spread=0.3, zero_offset=0.0)
+    yaws = []
+    for seed in range(8):
+        obs, info = env.reset(seed=seed)
+        yaw = info["initial_yaw"]
+        assert abs(yaw) <= 0.3
+        np.testing.assert_allclose(obs[32:34], 0.0, atol=1e-9)  # head at the origin
+        tail = env._client.getBasePositionAndOrientation(env._body)[0]
+        np.testing.assert_allclose(tail[:2], [-0.8 * np.cos(yaw), -0.8 * np.sin(yaw)], atol=1e-9)
+        yaws.append((yaw, seed))
+    # without an offset the snake walks straight along its start heading
+    for yaw, seed in (min(yaws), max(yaws)):
+        assert abs(yaw) > 0.1
+        info = _head_after(env, 150, seed)
+        x, y = info["head_xy"]
+        assert np.sign(y) == np.sign(yaw) and abs(y) > 0.5 * x * abs(np.tan(yaw)), (yaw, x, y)
+    env.close()
+
+
+def test_lateral_friction_asymmetry_steers():
+    ys = {}
+    for a in (-0.3, 0.0, 0.3):
+        env = SnakeEnv(mu_lateral_asymmetry=a, zero_offset=0.0)
+        ys[a] = _head_after(env, 150, 0)["head_xy"][1]
+        env.close()
+    assert abs(ys[0.0]) < 0.05  # symmetric: straight
+    assert np.sign(ys[0.3]) == -np.sign(ys[-0.3])
+    assert min(abs(ys[0.3]), abs(ys[-0.3])) > abs(ys[0.0]) + 0.1, ys
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"zero_offset_spread": -0.01}, {"heading_spread": -0.1}, {"mu_lateral_asymmetry": 1.5}],
+)
+def test_option_validation(kwargs):
+    with pytest.raises(ValueError):
+        SnakeEnv(**kwargs)
+
+
+def test_steer_policy_terms():
+    info = {"cpg_phase": np.full(8, np.pi / 2)}  # sin = 1: the action is base + u
+    obs = np.zeros(34, np.float32)
+    p = SteerPolicy(constant_policy(0.5), (0.5, 2.0, 0.0, 0.0), window=3, u_max=10.0)
+    p.reset()
+    us = []
+    for y in (0.1, 0.2, 0.6, 0.0):
+        obs[33] = y
+        us.append(float(p(obs, info)[0]))
+    # y averaged over the last 3 readings
+    np.testing.assert_allclose(us, [0.7, 0.8, 1.1, 0.5 + 2 * 0.8 / 3], atol=1e-6)
+    clipped = SteerPolicy(constant_policy(0.5), (0.0, 100.0, 0.0, 0.0), u_max=3.0)
+    obs[33] = 1.0
+    assert clipped(obs, info)[0] == pytest.approx(3.0)
+    heading = SteerPolicy(constant_policy(0.5), (0.0, 0.0, 1.0, 0.0), window=2, u_max=10.0)
+    heading.reset()
+    for x, y in ((0.0, 0.0), (0.1, 0.01), (0.2, 0.02)):
+        obs[32], obs[33] = x, y
+        u = heading(obs, info)[0]
+    assert u == pytest.approx(0.1, rel=1e-5)  # dy/dx over the window
+    assert heading.feedback and not SteerPolicy(constant_policy(0.5), (1, 0, 0, 0)).feedback
+    with pytest.raises(ValueError):
+        SteerPolicy(constant_policy(0.5), (0, 0, 1, 0), window=1)
+
+
+def test_y_feedback_reduces_the_drift_and_suffers_the_occlusion():
+    from protocols import failures
+
+    seeds = [0, 1]
+    env = tasks.make("snake")
+    base = constant_policy(0.25)
+    open_loop = evaluate(env, base, seeds)
+    feedback = SteerPolicy(base, (0.0, 10.0, 0.0, 0.0))  # memoryless, on the observed y
+    closed = evaluate(env, feedback, seeds)
+    drift = np.mean([abs(r.final_y) for r in open_loop])
+    assert np.mean([abs(r.final_y) for r in closed]) < drift - 0.2, drift
+    occluded_env = failures.make(tasks.make("snake"), "marker-occlusion")
+    occluded = evaluate(occluded_env, feedback, seeds)
+    # the wrong marker reading (y = 0.5) steers the feedback controller off; open loop ignores it
+    assert np.mean([r.score for r in occluded]) < np.mean([r.score for r in closed]) - 5
+    assert [r.score for r in evaluate(occluded_env, base, seeds)] == [r.score for r in open_loop]
+    env.close()
+    occluded_env.close()
+
+
+def test_compare_wiring_and_cli_conditions():
+    rows = compare(
+        "default", eval_episodes=1, gain_rollouts=0, verbose=False, bias_seeds=1, bias_grid=[-0.5]
+    )
+    names = [r.name for r in rows]
+    assert names[0].startswith("constant") and len(rows) == 4
+    assert [r.feedback for r in rows] == [False, False, True, True]
+    for r in rows[2:]:
+        assert r.occluded is not None and r.open_part is not None
+    assert "best feedback - best open loop" in verdict(rows)
+    assert "controller" in table("default", rows)
+    with pytest.raises(SystemExit):
+        main(["--compare", "no-such-condition"])
+
+
+class _BiasEnv:
+    """One-step stand-in for the snake: the phase makes sin(zeta) = 1, so the action is the
+    base + u0, and the score peaks at u0 = ``target``."""
+
+    def __init__(self, target: float):
+        self.target = target
+
+    def reset(self, seed=None):
+        return np.zeros(34, np.float32), {"cpg_phase": np.full(8, np.pi / 2)}
+
+    def step(self, action):
+        reward = -abs(float(action[0]) - self.target)
+        return np.zeros(34, np.float32), reward, True, False, {"head_xy": (0.0, 0.0)}
+
+
+@pytest.mark.parametrize("target, expected", [(0.3, 0.3), (-2.6, -2.6), (5.0, 3.0)])
+def test_search_bias_finds_the_best_bias_within_the_clip(target, expected):
+    from protocols.snake_search import U_MAX, search_bias
+
+    base = lambda obs, info: np.zeros(8, np.float32)  # noqa: E731
+    policy, used = search_bias(_BiasEnv(target), base, np.random.default_rng(0), seeds=1)
+    assert policy.u0 == pytest.approx(expected, abs=1e-6)
+    assert abs(policy.u0) <= U_MAX and not policy.feedback
+    assert used >= 17  # the coarse grid at least
