@@ -53,6 +53,7 @@ __all__ = [
     "StepMeans",
     "agent_seed",
     "check_config",
+    "close_envs",
     "computation",
     "episode_row",
     "episode_seed",
@@ -245,6 +246,7 @@ def make_eval_envs(spec: RunSpec) -> dict[str, Any]:
 
 
 def close_envs(env, eval_envs: Mapping[str, Any]) -> None:
+    """Close a run's training env and its evaluation envs."""
     env.close()
     for eval_env in eval_envs.values():
         eval_env.close()
