@@ -35,7 +35,11 @@ import torch
 import tasks
 from fffb import FFFBAgent, FFFBConfig
 from protocols import methods
-from protocols.train import episode_seed
+
+try:
+    from protocols.run import episode_seed
+except ImportError:  # the single-seed code this script runs with keeps it in protocols.train
+    from protocols.train import episode_seed
 
 HERE = Path(__file__).parent
 SEEDS = (0, 1, 2)
