@@ -481,3 +481,38 @@ register(
         failure_presets=SNAKE_PRESETS,
     )
 )
+
+
+def make_snake_drift(max_episode_steps: int = 2000, **kwargs: Any) -> gym.Env:
+    """:func:`make_snake` with ``heading_spread=0.1`` and ``goal_x=6.0`` unless overridden: the
+    variant in which steering on the marker pays (``docs/tasks/snake.md``)."""
+    kwargs.setdefault("heading_spread", 0.1)
+    kwargs.setdefault("goal_x", 6.0)
+    return make_snake(max_episode_steps=max_episode_steps, **kwargs)
+
+
+# The registered snake's drift is the same every episode, so an open-loop policy cancels it and
+# feedback on the marker gains nothing (docs/tasks/snake.md: best y-feedback -8.2 against best
+# open loop -8.2). This variant sets the robot down at a random heading (+-0.1 rad, uniform) and
+# puts the goal at 6 m (about 490 steps): there the y-feedback yardstick scores -18.8 +- 4.7 and
+# the best open loop -55.4 +- 37.4 (``python -m protocols.snake_search --compare
+# goal-6m-heading-spread-0.1 --seed 0``), and the feedback controller loses 39 points to the
+# marker occlusion. The threshold -30 lies between the two: a run above it steers on the marker.
+register(
+    TaskSpec(
+        name="snake-drift",
+        description="the snake with a random start heading (+-0.1 rad) and the goal at 6 m, "
+        "where steering on the marker pays",
+        factory=make_snake_drift,
+        obs_labels=SNAKE_LABELS,
+        action_size=N_JOINTS,
+        max_episode_steps=2000,
+        success=SuccessRule(
+            threshold=-30.0,
+            window=10,
+            source="best open loop -55.4, y-feedback yardstick -18.8 (docs/tasks/snake.md)",
+        ),
+        tags=frozenset({"snake", "bullet"}),
+        failure_presets=SNAKE_PRESETS,
+    )
+)

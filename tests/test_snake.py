@@ -352,3 +352,19 @@ def test_search_bias_finds_the_best_bias_within_the_clip(target, expected):
     assert policy.u0 == pytest.approx(expected, abs=1e-6)
     assert abs(policy.u0) <= U_MAX and not policy.feedback
     assert used >= 17  # the coarse grid at least
+
+
+def test_snake_drift_variant_is_the_snake_with_heading_spread_and_far_goal():
+    spec, base = tasks.get("snake-drift"), tasks.get("snake")
+    assert spec.obs_labels == base.obs_labels and spec.action_size == base.action_size
+    assert spec.failure_presets == base.failure_presets
+    assert spec.success.threshold == -30.0 and "paper" not in spec.tags
+    env = tasks.make("snake-drift")
+    inner = env.unwrapped
+    assert inner.heading_spread == 0.1 and inner.goal_x == 6.0
+    _, info = env.reset(seed=3)
+    assert 0.0 < abs(info["initial_yaw"]) <= 0.1
+    env.close()
+    straight = tasks.make("snake-drift", heading_spread=0.0).unwrapped  # options still override
+    assert straight.heading_spread == 0.0 and straight.goal_x == 6.0
+    straight.close()
