@@ -513,7 +513,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="run seeds 0..N-1 instead of the protocol's (run ids do not change, so "
         "a larger count reuses the runs already done)",
     )
-    p.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes (default: this machine's CPU count); with --backend ray, how many work "
+        "items a group of seeds is split into (give the cluster's CPU count)",
+    )
     p.add_argument(
         "--no-batch",
         action="store_true",

@@ -536,7 +536,13 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
             runtime_env={"env_vars": {"MUJOCO_GL": "disable"}},
         )
     try:
-        events = Queue()
+        # the progress queue is an actor: pinned to the driver's node, so that a worker node that
+        # dies takes only its own runs (Ray retries them elsewhere, resuming from their
+        # checkpoints in the shared store), never the sweep's progress
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        events = Queue(actor_options={"scheduling_strategy": here})
         single = ray.remote(num_cpus=1)(_execute)
         group = ray.remote(num_cpus=1)(_execute_group)
 

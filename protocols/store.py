@@ -1,11 +1,11 @@
 """The results store: one directory per protocol, one subdirectory per run.
 
 A run directory holds ``spec.json`` (the resolved run spec; the method's full configuration,
-defaults included, as ``config``; package versions, Python, platform and git commit of the
-session that started it; and one ``resumed`` record of the same fields, with its start episode,
-per later session), ``episodes.parquet`` (one row per training episode), ``evals.parquet``
-(one row per evaluation episode, when the run evaluates), and finally ``done``: a run without
-``done`` is incomplete.
+defaults included, as ``config``; package versions, Python, platform, git commit and host (and
+Ray node) of the session that started it; and one ``resumed`` record of the same fields, with
+its start episode, per later session), ``episodes.parquet`` (one row per training episode),
+``evals.parquet`` (one row per evaluation episode, when the run evaluates), and finally
+``done``: a run without ``done`` is incomplete.
 Every write is atomic (a temporary file in the same directory, then ``os.replace``), so an
 interrupted run never leaves a half-written file behind. Reports read only this store, through
 :func:`load`.
@@ -214,7 +214,20 @@ def provenance() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "git_commit": _git_commit(),
+        **_where(),
     }
+
+
+def _where() -> dict[str, str]:
+    """The machine that computes this session (``host``) and, in a Ray worker, its Ray node
+    (``ray_node``): on a cluster a run resumed elsewhere after a node died says so."""
+    import sys
+
+    out = {"host": platform.node()}
+    ray = sys.modules.get("ray")  # never imported for it: only a Ray worker has it loaded
+    if ray is not None and ray.is_initialized():
+        out["ray_node"] = ray.get_runtime_context().get_node_id()
+    return out
 
 
 def export_finished(source: Path, dest: Path, *, policies: bool = False) -> list[Path]:

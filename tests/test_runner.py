@@ -356,6 +356,67 @@ def test_ray_backend_runs_smoke(tmp_path):
     check_store(tmp_path / "smoke", protocol)
 
 
+def _sessions(run_dir: Path) -> list[dict]:
+    record = json.loads((run_dir / "spec.json").read_text())
+    return [record, *record.get("resumed", [])]
+
+
+def test_ray_cluster_spreads_runs_and_resumes_after_a_node_dies(tmp_path):
+    """A two-node Ray cluster on this machine (``ray.cluster_utils.Cluster``: a head and a
+    worker node, one CPU each): the smoke protocol's two groups run one on each node; the worker
+    node is killed once one of its runs has a checkpoint; Ray retries that group on the head,
+    which resumes it from the checkpoint in the shared store; the store ends with every run done
+    exactly once, and the resumed run's sessions name both nodes."""
+    pytest.importorskip("ray", reason="ray is an optional extra ('.[ray]') not installed here")
+    import threading
+
+    from ray.cluster_utils import Cluster
+
+    text = SMOKE.read_text().replace("episodes = 4", "episodes = 8")
+    path = tmp_path / "smoke.toml"
+    path.write_text(text)
+    protocol = spec.load(path)
+    out = tmp_path / "out"
+    root = out / protocol.name
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        worker = cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        head_id, worker_id = cluster.head_node.node_id, worker.node_id
+        killed: list[Path] = []
+
+        def kill_worker_mid_run() -> None:
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                for ckpt in root.glob("*/checkpoint.pt"):
+                    run_dir = ckpt.parent
+                    try:
+                        on_worker = _sessions(run_dir)[-1].get("ray_node") == worker_id
+                    except (OSError, ValueError):
+                        continue
+                    if on_worker and not (run_dir / "done").exists():
+                        killed.append(run_dir)
+                        cluster.remove_node(worker, allow_graceful=False)
+                        return
+                time.sleep(0.05)
+
+        killer = threading.Thread(target=kill_worker_mid_run, daemon=True)
+        killer.start()
+        summary = runner.run(runner.expand(protocol, out), backend="ray", address=cluster.address,
+                             workers=2, progress=False)  # fmt: skip
+        killer.join(timeout=5)
+    finally:
+        cluster.shutdown()
+    assert killed, "no run on the worker node was caught between its checkpoint and its end"
+    assert summary.ok and summary.done == 4, summary
+    check_store(root, protocol)
+    first = {_sessions(d)[0]["ray_node"] for d in store.iter_runs(root)}
+    assert first == {head_id, worker_id}  # the two groups started on the two nodes
+    resumed = _sessions(killed[0])
+    assert [s["ray_node"] for s in resumed] == [worker_id, head_id]
+    assert 0 < resumed[1]["episode"] < protocol.episodes
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "protocols").glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_protocols_load(path):
     """Every protocol file of the suite validates, in full and in its quick variant."""
