@@ -559,6 +559,16 @@ def _watch(w: _Writer, s: Section) -> None:
                 "band where the marker is occluded shaded; right: the joints' mean stiffness (the "
                 "actuators' state, after their lag), the failure's active steps shaded.",
             )
+            if region is not None and all(r.stiffness for r in rollouts.values()):
+                w.figure(
+                    figures.snake_joint_stiffness(
+                        rollouts,
+                        f"{run['task']} seed {run['seed']}: each joint's stiffness under {name}",
+                    ),
+                    f"{run['task']}-{run['method']}-stiffness-{name}",
+                    f"each joint's stiffness under {name} (the paper's Fig. 9), per policy; the "
+                    "steps where the marker reads wrong shaded in the policy's colour.",
+                )
     if errors:
         w.add(
             Text(

@@ -402,6 +402,36 @@ def snake_paths(rollouts: dict[str, Any], region: tuple[float, float] | None,
     return fig
 
 
+@_styled
+def snake_joint_stiffness(rollouts: dict[str, Any], title: str) -> Figure:
+    """The paper's Fig. 9 picture: each joint's stiffness (the actuator's state, after its lag)
+    over the episode, one panel per joint, one line per policy; the steps where the failure is
+    active for a policy shaded in its colour."""
+    joints = next(len(r.stiffness[0]) for r in rollouts.values() if r.stiffness)
+    cols = 2
+    rows = -(-joints // cols)
+    fig = _figure(cols, rows, width=4.6, height=1.5)
+    for j, ax in enumerate(fig.axes):
+        if j >= joints:
+            ax.set_axis_off()
+            continue
+        for policy, r in rollouts.items():
+            if not r.stiffness:
+                continue
+            k = np.asarray(r.stiffness)[:, j]
+            color = POLICY_COLORS.get(policy, "grey")
+            ax.plot(np.arange(len(k)), k, color=color, lw=1.0, label=policy)
+            for start, stop in _runs_of(np.asarray(r.active, dtype=bool)):
+                ax.axvspan(start, stop, color=color, alpha=0.1, lw=0)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_ylabel(f"k, joint {j}", fontsize="small")
+        if j >= joints - cols:
+            ax.set_xlabel("step")
+    fig.axes[0].legend(fontsize="x-small", ncols=len(rollouts))
+    fig.suptitle(title, wrap=True)
+    return fig
+
+
 def _runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
     """The [start, stop) step ranges where ``mask`` is True."""
     edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))

@@ -203,6 +203,8 @@ def test_the_report_shows_frames_of_a_run_that_kept_its_policy(tmp_path, task, f
     assert list((tmp_path / "report").glob(f"figures/*watch-{failure}.png"))
     paths = list((tmp_path / "report").glob(f"figures/*paths-{failure}.png"))
     assert bool(paths) == (task == "snake")  # the head's path: the snake's picture
+    joints = list((tmp_path / "report").glob(f"figures/*stiffness-{failure}.png"))
+    assert bool(joints) == (task == "snake")  # each joint's stiffness (Fig. 9): a region failure
 
 
 def test_bad_input_to_the_policy_commands_exits_2_naming_it(tmp_path):

@@ -1,0 +1,98 @@
+"""Each policy under each failure, with 95% intervals over runs: the table ``docs/fidelity.md``
+quotes for the snake, from the evaluations of ``fffb eval`` (``evals-extra.parquet``) or a
+protocol's final evaluation.
+
+A run is the unit: each run's mean over its evaluation episodes is one value, and the interval
+is Student's t over the runs (with 4 runs a bootstrap over runs would be far too narrow). The
+change under a failure is paired: each run's mean of (score under the failure - clean score on
+the same evaluation seed), then the same interval over runs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from reports.data import Section
+from reports.tables import POLICIES, final_evals
+
+__all__ = ["markdown", "policy_table", "t_interval"]
+
+COLUMNS = ["task", "method", "policy", "failure", "runs", "episodes_per_run", "mean", "low",
+           "high", "change", "change_low", "change_high"]  # fmt: skip
+
+
+def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): Student's t interval of the mean of ``values`` (NaN bounds for fewer
+    than two values)."""
+    x = np.asarray(values, dtype=float)
+    mean = float(x.mean()) if len(x) else float("nan")
+    if len(x) < 2:
+        return mean, float("nan"), float("nan")
+    half = stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    return mean, mean - float(half), mean + float(half)
+
+
+def policy_table(section: Section, source: str = "extra", clean: str = "none") -> pd.DataFrame:
+    """Per task, method, policy and failure: the mean over runs of each run's mean score with its
+    t interval, and the paired change against ``clean`` with its interval. ``source``: "extra"
+    (``fffb eval``'s plain failures; sweeps left out) or "protocol" (each run's final
+    evaluation)."""
+    if source == "extra":
+        evals = section.evals_extra
+        if not evals.empty and "sweep" in evals:
+            evals = evals[evals["sweep"].isna()]
+    elif source == "protocol":
+        evals = final_evals(section.evals)
+    else:
+        raise ValueError(f"source must be 'extra' or 'protocol', got {source!r}")
+    if evals.empty:
+        return pd.DataFrame(columns=COLUMNS)
+    key = ["run_id", "eval_seed"]
+    rows = []
+    for (task, method), g in evals.groupby(["task", "method"], sort=False):
+        failures = [clean, *sorted(set(g["failure"]) - {clean})]
+        for policy in [p for p in POLICIES if p in set(g["policy"])]:
+            mine = g[g["policy"] == policy]
+            ref = mine[mine["failure"] == clean][[*key, "score"]].rename(columns={"score": "ref"})
+            for failure in [f for f in failures if f in set(mine["failure"])]:
+                part = mine[mine["failure"] == failure]
+                per_run = part.groupby("run_id")["score"].mean()
+                mean, low, high = t_interval(per_run)
+                pr = part[[*key, "score"]].merge(ref, on=key, how="inner")
+                change = (pr["score"] - pr["ref"]).groupby(pr["run_id"]).mean()
+                c, c_low, c_high = t_interval(change) if len(change) else (np.nan,) * 3
+                rows.append({"task": task, "method": method, "policy": policy,
+                             "failure": failure, "runs": len(per_run),
+                             "episodes_per_run": int(part.groupby("run_id").size().median()),
+                             "mean": mean, "low": low, "high": high, "change": c,
+                             "change_low": c_low, "change_high": c_high})  # fmt: skip
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def markdown(table: pd.DataFrame, clean: str = "none") -> str:
+    """The table as markdown: one row per policy, per failure its score [95% CI] and, for the
+    failures, the change against ``clean`` [95% CI]."""
+    failures = [clean, *[f for f in dict.fromkeys(table["failure"]) if f != clean]]
+    head = ["policy", "runs", f"{clean} [95% CI]"]
+    head += [f"{f} [95% CI] | change [95% CI]" for f in failures[1:]]
+    lines = [
+        "| " + " | ".join(head) + " |",
+        "| " + " | ".join(["---"] * (2 + 2 * len(failures) - 1)) + " |",
+    ]
+    for policy, g in table.groupby("policy", sort=False):
+        by = g.set_index("failure")
+        cells = [policy, str(int(by["runs"].max()))]
+        for f in failures:
+            if f not in by.index:
+                cells += ["-"] if f == clean else ["-", "-"]
+                continue
+            r = by.loc[f]
+            cells.append(f"{r['mean']:.1f} [{r['low']:.1f}, {r['high']:.1f}]")
+            if f != clean:
+                cells.append(
+                    f"{r['change']:+.1f} [{r['change_low']:+.1f}, {r['change_high']:+.1f}]"
+                )
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
