@@ -42,8 +42,15 @@ from fffb.traces import BatchedTraces, BatchedTSoft
 
 __all__ = ["BatchedFFFB", "FFFBAgent"]
 
-# each seed's gradient view is a strided slice of the flat [N, P] buffer, by design
-warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout")
+
+def _backward(loss: torch.Tensor, retain_graph: bool = False) -> None:
+    """``loss.backward()`` into the flat gradient buffer. Each seed's gradient view is a strided
+    slice of the flat [N, P] buffer by design, so autograd's warning that grad and param do not
+    obey the gradient layout is silenced here, for this call only."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout")
+        loss.backward(retain_graph=retain_graph)
+
 
 METRICS = (
     "w", "d", "H_fb", "H_ff", "delta", "coef", "tau", "value", "loss_value", "loss_model",
@@ -657,7 +664,7 @@ class BatchedFFFB:
         cfg, grad = self.cfg, self.grad
         if not cfg.traces:
             grad.zero_()
-            loss_all.sum().backward()  # eq. 32 directly
+            _backward(loss_all.sum())  # eq. 32 directly
             return torch.ones(self.n, dtype=torch.float64)
         # traced: g = grad(V + ln pi - L_model) (see fffb.traces); untraced: tau L_model
         decay = self.traces.decay(div[:, 0])
@@ -685,10 +692,10 @@ class BatchedFFFB:
                            cfg.trace_model)  # fmt: skip
         else:
             grad.zero_()
-            (v + log_pi).sum().backward(retain_graph=True)
+            _backward((v + log_pi).sum(), retain_graph=True)
             g = grad.clone()
             grad.zero_()
-            loss_model.sum().backward()
+            _backward(loss_model.sum())
             if cfg.trace_model:
                 g.sub_(grad)
             e2 = tr.update(g, decay)

@@ -436,3 +436,22 @@ def test_fused_kernels_match_the_eager_path_to_rounding():
     assert np.allclose(a0, a1, rtol=1e-5, atol=1e-6)
     for k in m0:
         assert np.allclose(m0[k], m1[k], rtol=1e-4, atol=1e-6, equal_nan=True), k
+
+
+def test_a_batched_step_warns_nothing_and_leaves_the_warning_filters_alone():
+    """Each seed's gradient is a strided view of the flat buffer, which autograd warns about;
+    the method silences that warning for its own backward calls only."""
+    import warnings
+
+    before = list(warnings.filters)
+    rng = np.random.default_rng(0)
+    core = BatchedFFFB(5, np.full(1, -1.0), np.full(1, 1.0), [0, 1, 2], FFFBConfig())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        obs = rng.normal(size=(3, 5)).astype(np.float32)
+        for _ in range(3):
+            action = core.act(obs)
+            nxt = rng.normal(size=(3, 5)).astype(np.float32)
+            core.observe(obs, action, np.ones(3), nxt, np.zeros(3, bool), np.zeros(3, bool))
+            obs = nxt
+    assert warnings.filters == before
