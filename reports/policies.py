@@ -10,6 +10,9 @@ the same evaluation seed), then the same interval over runs.
 
 from __future__ import annotations
 
+import argparse
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 from scipy import stats
@@ -17,7 +20,7 @@ from scipy import stats
 from reports.data import Section
 from reports.tables import POLICIES, final_evals
 
-__all__ = ["markdown", "policy_table", "t_interval"]
+__all__ = ["main", "markdown", "policy_table", "runs_markdown", "t_interval"]
 
 COLUMNS = ["task", "method", "policy", "failure", "runs", "episodes_per_run", "mean", "low",
            "high", "change", "change_low", "change_high"]  # fmt: skip
@@ -96,3 +99,48 @@ def markdown(table: pd.DataFrame, clean: str = "none") -> str:
                 )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def runs_markdown(section: Section, blocks: int = 10) -> str:
+    """One row per done run: its training score averaged over consecutive blocks of ``blocks``
+    episodes, its final score (the task's success window) and mean w over that window."""
+    done = section.done.sort_values("seed")
+    lines = []
+    for r in done.itertuples():
+        ep = section.episodes[section.episodes["run_id"] == r.run_id].sort_values("episode")
+        score = ep["score"].to_numpy(float)
+        means = [score[i : i + blocks].mean() for i in range(0, len(score), blocks)]
+        if not lines:
+            head = [f"{i}-{min(i + blocks, len(score)) - 1}" for i in range(0, len(score), blocks)]
+            lines = [
+                f"| seed | score, mean of episodes {' / '.join(head)} | final score | final w |",
+                "| --- | --- | --- | --- |",
+            ]
+        lines.append(
+            f"| {r.seed} | {' / '.join(f'{m:.0f}' for m in means)} | {r.final_score:.1f} | "
+            f"{r.final_w:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m reports.policies", description=__doc__)
+    parser.add_argument("dir", help="a protocol's results store")
+    parser.add_argument(
+        "--source",
+        choices=["extra", "protocol"],
+        default="extra",
+        help="fffb eval's evaluations (default) or the protocol's final ones",
+    )
+    args = parser.parse_args(argv)
+    from reports.data import load_section
+
+    section = load_section(Path(args.dir))
+    print(runs_markdown(section))
+    print()
+    print(markdown(policy_table(section, args.source)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
