@@ -1,0 +1,166 @@
+"""Replay a stored run step by step: reproduce its episodes and log every online step of some.
+
+``python -m protocols.replay RUN_DIR --log 54-58 --out steps.parquet`` retrains the run of
+``RUN_DIR`` (a run of a seed-batched method, e.g. fffb) as a group of one seed, from episode 0
+or from a checkpoint of it (``--checkpoint``: the run's own, or an archived copy), with its own
+seeds, configuration and kernels. A seed's numbers do not depend on its group
+(``protocols.batched``), so the replay is the stored run: every replayed episode's steps and
+score are checked against the stored row (``episodes.parquet``, or the checkpoint's rows of an
+unfinished run), and the first mismatch stops the replay with an error. In the episodes of
+``--log`` every step's metrics (``fffb.method.METRICS``, ``DIAGNOSTICS`` and the gradient norms
+of ``SAMPLED``, which a training run samples every ``DIAGNOSE_EVERY``-th update and the replay
+measures at every step) are written to ``--out``, one row per step with its episode and step.
+Measuring the gradient norms at every step changes nothing the run learns: they are extra
+backward passes whose results only the metrics read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from protocols import methods, store
+from protocols import run as run_mod
+from protocols.run import RunSpec
+
+__all__ = ["ReplayMismatch", "main", "replay"]
+
+
+class ReplayMismatch(RuntimeError):
+    """A replayed episode differs from the stored one."""
+
+
+def _stored_rows(run_dir: Path) -> pd.DataFrame:
+    path = run_dir / store.EPISODES
+    if path.exists():
+        return pd.read_parquet(path)
+    ckpt = run_dir / store.CHECKPOINT
+    if ckpt.exists():
+        return pd.DataFrame(run_mod.load_checkpoint(ckpt).rows)
+    raise FileNotFoundError(f"{run_dir}: neither {store.EPISODES} nor {store.CHECKPOINT}")
+
+
+def replay(
+    run_dir: Path,
+    log: range,
+    *,
+    checkpoint: Path | None = None,
+    until: int | None = None,
+) -> pd.DataFrame:
+    """Replay the run of ``run_dir`` up to episode ``until`` (default: the end of ``log``) and
+    return the per-step rows of the episodes in ``log``; raise :class:`ReplayMismatch` at the
+    first episode whose steps or score differ from the stored one."""
+    import fffb.method
+    from protocols.spec import import_plugins
+
+    run_dir = Path(run_dir)
+    record = json.loads((run_dir / store.SPEC).read_text())
+    protocol = run_dir.parent / store.PROTOCOL  # its plugins (e.g. a study's variants)
+    if protocol.exists():
+        import_plugins(tuple(json.loads(protocol.read_text()).get("imports", ())))
+    spec = RunSpec(**record["run"])
+    if not methods.batchable(spec.method):
+        raise ValueError(f"method {spec.method!r} has no seed-batched implementation to replay")
+    resolved = run_mod.resolve(spec)
+    if resolved.computation != record.get("computation"):
+        raise ValueError(
+            f"{run_dir} was computed with {record.get('computation')}, this machine computes "
+            f"{resolved.computation}: the replay would not be the run"
+        )
+    stored = _stored_rows(run_dir).set_index("episode")
+    until = (log.stop if until is None else until) if len(log) else until
+    if until is None or until > spec.episodes:
+        raise ValueError(f"replay until episode {until}: the run has {spec.episodes}")
+    torch.set_num_threads(1)
+    env = run_mod.make_env(spec)
+    core = methods.make_batched(spec.method, env.observation_space, env.action_space,
+                                [run_mod.agent_seed(spec.seed)], **resolved.overrides)  # fmt: skip
+    episode = 0
+    if checkpoint is not None:
+        saved = run_mod.load_checkpoint(Path(checkpoint))
+        core.load_seed_state(0, saved.agent)
+        episode = saved.episode
+    if len(log) and log.start < episode:
+        raise ValueError(f"--log starts at episode {log.start}, the checkpoint at {episode}")
+    every = fffb.method.DIAGNOSE_EVERY
+    out: list[dict[str, Any]] = []
+    try:
+        while episode < until:
+            logging = episode in log
+            fffb.method.DIAGNOSE_EVERY = 1 if logging else every
+            core.reset(0)
+            obs, _ = env.reset(seed=run_mod.episode_seed(spec.seed, episode))
+            score, steps, done = 0.0, 0, False
+            while not done:
+                action = core.act(obs[None])
+                nxt, reward, term, trunc, _ = env.step(action[0])
+                metrics = core.observe(obs[None], action, np.array([float(reward)]), nxt[None],
+                                       np.array([term]), np.array([trunc]))  # fmt: skip
+                if logging:
+                    row = {"episode": episode, "step": steps, "reward": float(reward)}
+                    row.update({k: float(v[0]) for k, v in metrics.items()})
+                    row.update({f"obs_{j}": float(x) for j, x in enumerate(obs)})
+                    row.update({f"action_{j}": float(x) for j, x in enumerate(action[0])})
+                    out.append(row)
+                score += float(reward)
+                steps += 1
+                obs, done = nxt, bool(term or trunc)
+            if episode in stored.index:
+                want = stored.loc[episode]
+                if int(want["steps"]) != steps or float(want["score"]) != score:
+                    raise ReplayMismatch(
+                        f"episode {episode}: replayed {steps} steps, score {score}; stored "
+                        f"{int(want['steps'])} steps, score {float(want['score'])}"
+                    )
+            episode += 1
+    finally:
+        fffb.method.DIAGNOSE_EVERY = every
+        env.close()
+    return pd.DataFrame(out)
+
+
+def _range(text: str) -> range:
+    lo, _, hi = text.partition("-")
+    try:
+        start, stop = int(lo), int(hi or lo) + 1
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--log takes A-B or A (episodes), got {text!r}") from None
+    if start < 0 or stop <= start:
+        raise argparse.ArgumentTypeError(f"--log {text!r}: an empty or negative range")
+    return range(start, stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m protocols.replay",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("run_dir", type=Path, help="a stored run's directory")
+    parser.add_argument("--log", type=_range, required=True, help="episodes to log, A-B")
+    parser.add_argument("--out", type=Path, required=True, help="per-step rows (.parquet)")
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="start from this checkpoint of the run (default: episode 0)",
+    )
+    args = parser.parse_args(argv)
+    steps = replay(args.run_dir, args.log, checkpoint=args.checkpoint)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    steps.to_parquet(args.out)
+    print(
+        f"replayed to episode {args.log.stop} (every episode as stored); {len(steps)} steps of "
+        f"episodes {args.log.start}-{args.log.stop - 1} in {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,58 @@
+"""protocols.replay: a stored run replays exactly (checked episode by episode) and logs every
+step of the episodes asked for; a replay that differs from the store stops with an error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from protocols import replay as replay_mod
+from protocols.batched import train_group
+from protocols.run import RunSpec
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    root = tmp_path_factory.mktemp("store")
+    specs = [RunSpec(task="cartpole-bullet", method="fffb", seed=s, episodes=3,
+                     max_episode_steps=30, checkpoint_every=2) for s in (0, 1)]  # fmt: skip
+    dirs = [root / s.run_id for s in specs]
+    train_group(specs, dirs)
+    return dirs
+
+
+def test_a_run_of_a_group_replays_alone_and_logs_every_step(stored):
+    run = stored[1]
+    steps = replay_mod.replay(run, range(1, 3))
+    episodes = pd.read_parquet(run / "episodes.parquet").set_index("episode")
+    assert sorted(steps["episode"].unique()) == [1, 2]
+    for ep, rows in steps.groupby("episode"):
+        assert len(rows) == episodes.loc[ep, "steps"]
+        assert rows["reward"].sum() == episodes.loc[ep, "score"]
+        assert rows["step"].tolist() == list(range(len(rows)))
+    # the gradient norms a training run samples every DIAGNOSE_EVERY-th update: every step here
+    assert np.isfinite(steps["g_pg_fb"]).all() and np.isfinite(steps["g_eta_ff"]).all()
+    assert {"w", "H_fb", "coef", "obs_0", "action_0"} <= set(steps.columns)
+    import fffb.method
+
+    assert fffb.method.DIAGNOSE_EVERY == 20  # restored
+
+
+def test_a_replay_that_differs_from_the_store_stops(stored, tmp_path):
+    import shutil
+
+    run = tmp_path / stored[0].name
+    shutil.copytree(stored[0], run)
+    episodes = pd.read_parquet(run / "episodes.parquet")
+    episodes.loc[episodes["episode"] == 1, "score"] += 1.0
+    episodes.to_parquet(run / "episodes.parquet")
+    with pytest.raises(replay_mod.ReplayMismatch, match="episode 1"):
+        replay_mod.replay(run, range(2, 3))
+
+
+def test_bad_ranges_are_refused(stored):
+    with pytest.raises(ValueError, match="the run has 3"):
+        replay_mod.replay(stored[0], range(2, 5))
+    with pytest.raises(SystemExit):
+        replay_mod.main([str(stored[0]), "--log", "x-y", "--out", "o.parquet"])
