@@ -20,7 +20,7 @@ from scipy import stats
 from reports.data import Section
 from reports.tables import POLICIES, final_evals
 
-__all__ = ["main", "markdown", "policy_table", "runs_markdown", "t_interval"]
+__all__ = ["main", "markdown", "per_run_markdown", "policy_table", "runs_markdown", "t_interval"]
 
 COLUMNS = ["task", "method", "policy", "failure", "runs", "episodes_per_run", "mean", "low",
            "high", "change", "change_low", "change_high"]  # fmt: skip
@@ -45,7 +45,7 @@ def policy_table(section: Section, source: str = "extra", clean: str = "none") -
     if source == "extra":
         evals = section.evals_extra
         if not evals.empty and "sweep" in evals:
-            evals = evals[evals["sweep"].isna()]
+            evals = evals[evals["sweep"].fillna("") == ""]  # a plain failure: "" (or none)
     elif source == "protocol":
         evals = final_evals(section.evals)
     else:
@@ -123,6 +123,34 @@ def runs_markdown(section: Section, blocks: int = 10) -> str:
     return "\n".join(lines)
 
 
+def per_run_markdown(section: Section, clean: str = "none") -> str:
+    """One row per done run (``fffb eval``'s plain failures): each policy's clean mean score,
+    then each policy's mean paired change under each failure."""
+    extra = section.evals_extra
+    if extra.empty:
+        return "(no fffb eval evaluations)"
+    extra = extra[extra["sweep"].fillna("") == ""]
+    pols = [p for p in POLICIES if p in set(extra["policy"])]
+    failures = sorted(set(extra["failure"]) - {clean})
+    key = ["run_id", "policy", "eval_seed"]
+    ref = extra[extra["failure"] == clean].set_index(key)["score"]
+    head = ["seed", *[f"{p} ({clean})" for p in pols]]
+    head += [f"{p}: change, {f}" for f in failures for p in pols]
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
+    seeds = section.done.set_index("run_id")["seed"]
+    for run_id in sorted(set(extra["run_id"]), key=lambda r: seeds.get(r, -1)):
+        mine = extra[extra["run_id"] == run_id]
+        cells = [str(seeds.get(run_id, "?"))]
+        for p in pols:
+            cells.append(f"{ref.loc[run_id, p].mean():.1f}")
+        for f in failures:
+            part = mine[mine["failure"] == f].set_index(key)["score"]
+            change = (part - ref.reindex(part.index)).groupby(level="policy").mean()
+            cells += [f"{change.get(p, float('nan')):+.1f}" for p in pols]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m reports.policies", description=__doc__)
     parser.add_argument("dir", help="a protocol's results store")
@@ -139,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     print(runs_markdown(section))
     print()
     print(markdown(policy_table(section, args.source)))
+    if args.source == "extra":
+        print()
+        print(per_run_markdown(section))
     return 0
 
 
