@@ -28,3 +28,23 @@ def test_the_stage_1_table_is_rebuilt_from_the_committed_results():
     table = sensitivity.early_table(store)
     assert len(table) >= 1 and (table["runs"] == 30).all()  # only whole variants are committed
     assert _block(DOC.read_text(), "sensitivity-early") == sensitivity.markdown(table)
+
+
+@pytest.mark.parametrize(
+    "name", ["paper-snake-runs", "paper-snake-policies", "paper-snake-per-run"]
+)
+def test_the_snake_tables_are_rebuilt_from_the_committed_results(name):
+    from reports import policies
+    from reports.data import load_section
+
+    store = ROOT / "reference-results" / "paper-snake"
+    if not store.exists():
+        pytest.fail("reference-results/paper-snake is missing: docs/fidelity.md quotes it")
+    section = load_section(store)
+    assert len(section.done) == 4  # the protocol's 4 seeds, all finished
+    build = {
+        "paper-snake-runs": lambda: policies.runs_markdown(section),
+        "paper-snake-policies": lambda: policies.markdown(policies.policy_table(section)),
+        "paper-snake-per-run": lambda: policies.per_run_markdown(section),
+    }
+    assert _block(DOC.read_text(), name) == build[name]()
