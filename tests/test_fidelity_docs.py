@@ -30,21 +30,24 @@ def test_the_stage_1_table_is_rebuilt_from_the_committed_results():
     assert _block(DOC.read_text(), "sensitivity-early") == sensitivity.markdown(table)
 
 
-@pytest.mark.parametrize(
-    "name", ["paper-snake-runs", "paper-snake-policies", "paper-snake-per-run"]
-)
+SNAKE_TABLES = {
+    "paper-snake-runs": ("paper-snake", lambda p, s: p.runs_markdown(s)),
+    "paper-snake-policies": ("paper-snake", lambda p, s: p.markdown(p.policy_table(s))),
+    "paper-snake-per-run": ("paper-snake", lambda p, s: p.per_run_markdown(s)),
+    "snake-drift-runs": ("snake-drift", lambda p, s: p.runs_markdown(s)),
+    "snake-drift-policies": ("snake-drift", lambda p, s: p.markdown(p.policy_table(s, "protocol"))),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SNAKE_TABLES))
 def test_the_snake_tables_are_rebuilt_from_the_committed_results(name):
     from reports import policies
     from reports.data import load_section
 
-    store = ROOT / "reference-results" / "paper-snake"
+    protocol, build = SNAKE_TABLES[name]
+    store = ROOT / "reference-results" / protocol
     if not store.exists():
-        pytest.fail("reference-results/paper-snake is missing: docs/fidelity.md quotes it")
+        pytest.fail(f"reference-results/{protocol} is missing: docs/fidelity.md quotes it")
     section = load_section(store)
     assert len(section.done) == 4  # the protocol's 4 seeds, all finished
-    build = {
-        "paper-snake-runs": lambda: policies.runs_markdown(section),
-        "paper-snake-policies": lambda: policies.markdown(policies.policy_table(section)),
-        "paper-snake-per-run": lambda: policies.per_run_markdown(section),
-    }
-    assert _block(DOC.read_text(), name) == build[name]()
+    assert _block(DOC.read_text(), name) == build(policies, section)
