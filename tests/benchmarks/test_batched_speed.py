@@ -1,5 +1,5 @@
-"""Seed-batched stepping on cartpole-bullet with fffb: steps/s per seed for N = 1, 8, 30 seeds in
-one batch (env stepping, acting and the online update of every seed, episode resets included),
+"""Seed-batched stepping on cartpole-bullet with fffb: steps/s per seed for N = 1, 8, 15, 30 seeds
+in one batch (env stepping, acting and the online update of every seed, episode resets included),
 and the unbatched single-seed loop (FFFBAgent + one env, as protocols.train runs it), all in the
 same benchmark run.
 
@@ -16,7 +16,7 @@ import tasks
 from protocols import methods
 
 RESULTS: dict[str, tuple[int, float]] = {}  # name -> (seeds, mean seconds per step)
-ROUNDS = {1: 60, 8: 15, 30: 6}
+ROUNDS = {1: 60, 8: 15, 15: 10, 30: 6}
 
 
 def _batched_stepper(n: int, fused: bool = False):
@@ -80,7 +80,7 @@ def test_unbatched_single_seed(benchmark):
 
 
 @pytest.mark.parametrize(("n", "fused"), [(1, False), (8, False), (30, False), (8, True),
-                                         (30, True)])  # fmt: skip
+                                         (15, True), (30, True)])  # fmt: skip
 def test_batched(benchmark, n, fused):
     """fused: fffb.fused's compiled kernels (what protocols.batched uses for 2+ seeds)."""
     torch.set_num_threads(1)
