@@ -75,6 +75,7 @@ produce them are in ``docs/tasks/snake.md``; the yardstick controllers are in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, ClassVar
 
@@ -464,7 +465,7 @@ SNAKE_PRESETS: dict[str, Any] = {
     "marker-loss": {"mode": "occlusion", "dims": ["x", "y"], "fill": "hold", "p": 0.3, "burst": 10},
 }
 
-register(
+_SNAKE_SPEC = register(
     TaskSpec(
         name="snake",
         description="snake robot with 8 variable-stiffness joints driven by a CPG (sec. 6.3)",
@@ -499,20 +500,18 @@ def make_snake_drift(max_episode_steps: int = 2000, **kwargs: Any) -> gym.Env:
 # goal-6m-heading-spread-0.1 --seed 0``), and the feedback controller loses 39 points to the
 # marker occlusion. The threshold -30 lies between the two: a run above it steers on the marker.
 register(
-    TaskSpec(
+    dataclasses.replace(
+        _SNAKE_SPEC,  # the same observation, action, episode limit and failure presets
         name="snake-drift",
         description="the snake with a random start heading (+-0.1 rad) and the goal at 6 m, "
         "where steering on the marker pays",
         factory=make_snake_drift,
-        obs_labels=SNAKE_LABELS,
-        action_size=N_JOINTS,
-        max_episode_steps=2000,
         success=SuccessRule(
             threshold=-30.0,
             window=10,
             source="best open loop -55.4, y-feedback yardstick -18.8 (docs/tasks/snake.md)",
         ),
         tags=frozenset({"snake", "bullet"}),
-        failure_presets=SNAKE_PRESETS,
+        gym_id="",  # empty: register gives it its own, fffb/SnakeDrift-v0
     )
 )
