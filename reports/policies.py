@@ -18,7 +18,7 @@ import pandas as pd
 from scipy import stats
 
 from reports.data import Section
-from reports.tables import POLICIES, final_evals
+from reports.tables import POLICIES, final_evals, paired
 
 __all__ = ["main", "markdown", "per_run_markdown", "policy_table", "runs_markdown", "t_interval"]
 
@@ -37,34 +37,43 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
     return mean, mean - float(half), mean + float(half)
 
 
+def _evaluations(section: Section, source: str) -> pd.DataFrame:
+    """``fffb eval``'s evaluations of plain failures (its sweeps left out: their ``sweep`` is
+    set, a plain failure's is "") or each run's final protocol evaluation."""
+    if source == "extra":
+        evals = section.evals_extra
+        if not evals.empty and "sweep" in evals:
+            evals = evals[evals["sweep"].fillna("") == ""]
+        return evals
+    if source == "protocol":
+        return final_evals(section.evals)
+    raise ValueError(f"source must be 'extra' or 'protocol', got {source!r}")
+
+
+def _run_changes(evals: pd.DataFrame, policy: str, failure: str, clean: str) -> pd.Series:
+    """Each run's mean paired change of ``policy`` under ``failure`` against ``clean``."""
+    pr = paired(evals, policy, failure, clean)
+    return (pr["score"] - pr["ref"]).groupby(pr["run_id"]).mean()
+
+
 def policy_table(section: Section, source: str = "extra", clean: str = "none") -> pd.DataFrame:
     """Per task, method, policy and failure: the mean over runs of each run's mean score with its
     t interval, and the paired change against ``clean`` with its interval. ``source``: "extra"
     (``fffb eval``'s plain failures; sweeps left out) or "protocol" (each run's final
     evaluation)."""
-    if source == "extra":
-        evals = section.evals_extra
-        if not evals.empty and "sweep" in evals:
-            evals = evals[evals["sweep"].fillna("") == ""]  # a plain failure: "" (or none)
-    elif source == "protocol":
-        evals = final_evals(section.evals)
-    else:
-        raise ValueError(f"source must be 'extra' or 'protocol', got {source!r}")
+    evals = _evaluations(section, source)
     if evals.empty:
         return pd.DataFrame(columns=COLUMNS)
-    key = ["run_id", "eval_seed"]
     rows = []
     for (task, method), g in evals.groupby(["task", "method"], sort=False):
         failures = [clean, *sorted(set(g["failure"]) - {clean})]
         for policy in [p for p in POLICIES if p in set(g["policy"])]:
             mine = g[g["policy"] == policy]
-            ref = mine[mine["failure"] == clean][[*key, "score"]].rename(columns={"score": "ref"})
             for failure in [f for f in failures if f in set(mine["failure"])]:
                 part = mine[mine["failure"] == failure]
                 per_run = part.groupby("run_id")["score"].mean()
                 mean, low, high = t_interval(per_run)
-                pr = part[[*key, "score"]].merge(ref, on=key, how="inner")
-                change = (pr["score"] - pr["ref"]).groupby(pr["run_id"]).mean()
+                change = _run_changes(g, policy, failure, clean)
                 c, c_low, c_high = t_interval(change) if len(change) else (np.nan,) * 3
                 rows.append({"task": task, "method": method, "policy": policy,
                              "failure": failure, "runs": len(per_run),
@@ -126,27 +135,21 @@ def runs_markdown(section: Section, blocks: int = 10) -> str:
 def per_run_markdown(section: Section, clean: str = "none") -> str:
     """One row per done run (``fffb eval``'s plain failures): each policy's clean mean score,
     then each policy's mean paired change under each failure."""
-    extra = section.evals_extra
+    extra = _evaluations(section, "extra")
     if extra.empty:
         return "(no fffb eval evaluations)"
-    extra = extra[extra["sweep"].fillna("") == ""]
     pols = [p for p in POLICIES if p in set(extra["policy"])]
     failures = sorted(set(extra["failure"]) - {clean})
-    key = ["run_id", "policy", "eval_seed"]
-    ref = extra[extra["failure"] == clean].set_index(key)["score"]
+    clean_means = extra[extra["failure"] == clean].groupby(["run_id", "policy"])["score"].mean()
+    changes = {(f, p): _run_changes(extra, p, f, clean) for f in failures for p in pols}
     head = ["seed", *[f"{p} ({clean})" for p in pols]]
     head += [f"{p}: change, {f}" for f in failures for p in pols]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
     seeds = section.done.set_index("run_id")["seed"]
     for run_id in sorted(set(extra["run_id"]), key=lambda r: seeds.get(r, -1)):
-        mine = extra[extra["run_id"] == run_id]
         cells = [str(seeds.get(run_id, "?"))]
-        for p in pols:
-            cells.append(f"{ref.loc[run_id, p].mean():.1f}")
-        for f in failures:
-            part = mine[mine["failure"] == f].set_index(key)["score"]
-            change = (part - ref.reindex(part.index)).groupby(level="policy").mean()
-            cells += [f"{change.get(p, float('nan')):+.1f}" for p in pols]
+        cells += [f"{clean_means.get((run_id, p), np.nan):.1f}" for p in pols]
+        cells += [f"{changes[f, p].get(run_id, np.nan):+.1f}" for f in failures for p in pols]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

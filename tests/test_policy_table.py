@@ -27,7 +27,7 @@ def _rows():
             for policy, loss in (("fb", {"a": 10.0, "b": 20.0}[run]), ("ff", 0.0)):
                 for failure, drop in (("none", 0.0), ("occ", loss)):
                     rows.append({"task": "t", "method": "m", "run_id": run, "eval_seed": seed,
-                                 "policy": policy, "failure": failure,
+                                 "episode_trained": 10, "policy": policy, "failure": failure,
                                  "sweep": "" if seed else None,  # fffb eval writes ""
                                  "score": base + jitter - drop})  # fmt: skip
     return pd.DataFrame(rows)
