@@ -9,6 +9,7 @@ Exit codes: 0 success, 1 a run or check failed, 2 bad input (an unknown name, a 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -500,6 +501,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a method config field (JSON value), repeatable",
     )
     p.add_argument("--max-episode-steps", type=int, default=None)
+    p.add_argument(
+        "--kernels",
+        choices=("eager", "fused", "compiled"),
+        default=None,
+        help="how the FB/FF method's update is computed (default: $FFFB_KERNELS, else fused; "
+        "compiled: the whole update as one torch.compile program, which takes minutes to "
+        "compile once per machine and is faster for one seed and small groups)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("run", help="run a protocol (a sweep), skipping runs already done")
@@ -526,6 +535,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="one process per run (default: the seeds of a batchable method train as one batch)",
     )
     p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument(
+        "--kernels",
+        choices=("eager", "fused", "compiled"),
+        default=None,
+        help="how the FB/FF method's update is computed (default: $FFFB_KERNELS, else fused; "
+        "compiled: the whole update as one torch.compile program, which takes minutes to "
+        "compile once per machine and is faster for one seed and small groups)",
+    )
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_run)
@@ -620,6 +637,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "kernels", None):  # read by fffb.fused.default_kernels, here and in workers
+        os.environ["FFFB_KERNELS"] = args.kernels
     try:
         if args.imports:
             from protocols.spec import import_plugins

@@ -25,14 +25,24 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["enabled_by_default", "gradient", "td_amsprop"]
+__all__ = ["KERNELS", "default_kernels", "gradient", "td_amsprop"]
+
+#: how the seed-batched method can be computed: ``eager`` (ATen operation by operation),
+#: ``fused`` (this module's two compiled kernels for the big element-wise passes) and
+#: ``compiled`` (:mod:`fffb.compiled`: the whole update as one compiled program)
+KERNELS = ("eager", "fused", "compiled")
 
 
-def enabled_by_default() -> bool:
-    """Fused kernels for batched training unless FFFB_FUSED=0 or scalar (reproducible) kernels."""
-    if os.environ.get("FFFB_FUSED", "1") == "0":
-        return False
-    return torch.backends.cpu.get_cpu_capability().lower() != "default"
+def default_kernels() -> str:
+    """The kernels of batched training in this process: ``FFFB_KERNELS`` (one of
+    :data:`KERNELS`; unset: ``fused``), and ``eager`` whatever it says under scalar
+    (reproducible) ATen kernels (``ATEN_CPU_CAPABILITY=default``)."""
+    value = os.environ.get("FFFB_KERNELS", "fused")
+    if value not in KERNELS:
+        raise ValueError(f"FFFB_KERNELS={value!r}: valid values are {', '.join(KERNELS)}")
+    if torch.backends.cpu.get_cpu_capability().lower() == "default":
+        return "eager"
+    return value
 
 
 def _gradient(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model: bool):

@@ -57,7 +57,7 @@ class _Log1p(torch.autograd.Function):
 
 def log1p(x: torch.Tensor) -> torch.Tensor:
     """ln(1 + x), batch-invariant (``torch.log1p`` is not)."""
-    return _Log1p.apply(x)
+    return (_Log1pC if torch.compiler.is_compiling() else _Log1p).apply(x)
 
 
 class _Sigmoid(torch.autograd.Function):
@@ -77,7 +77,7 @@ class _Sigmoid(torch.autograd.Function):
 
 def sigmoid(x: torch.Tensor) -> torch.Tensor:
     """1 / (1 + e^-x), batch-invariant (``torch.sigmoid`` is not, for negative x)."""
-    return _Sigmoid.apply(x)
+    return (_SigmoidC if torch.compiler.is_compiling() else _Sigmoid).apply(x)
 
 
 class _Softplus(torch.autograd.Function):
@@ -96,12 +96,51 @@ class _Softplus(torch.autograd.Function):
 
 def softplus(x: torch.Tensor) -> torch.Tensor:
     """ln(1 + e^x), batch-invariant (``F.softplus`` is not)."""
-    return _Softplus.apply(x)
+    return (_SoftplusC if torch.compiler.is_compiling() else _Softplus).apply(x)
 
 
 def silu(x: torch.Tensor) -> torch.Tensor:
     """x sigmoid(x), batch-invariant (``F.silu`` is not)."""
     return x * sigmoid(x)
+
+
+# The same three Functions in the setup_context form, which torch.func's transforms need: used
+# when torch.compile traces them (fffb.compiled differentiates with torch.func.vjp), where the
+# binding cost of that form is paid once, at compile time.
+class _Log1pC(torch.autograd.Function):
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return _log1p_values(x)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0])
+
+    backward = staticmethod(_Log1p.backward)
+
+
+class _SigmoidC(torch.autograd.Function):
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return _sigmoid_values(x)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(output)
+
+    backward = staticmethod(_Sigmoid.backward)
+
+
+class _SoftplusC(torch.autograd.Function):
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return torch.where(x > 20.0, x, _log1p_values(torch.exp(torch.clamp(x, max=20.0))))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0])
+
+    backward = staticmethod(_Softplus.backward)
 
 
 def scalar_pow(base: float, exponent: torch.Tensor) -> torch.Tensor:

@@ -201,8 +201,18 @@ class BatchedFFFB:
         *,
         keep_modules: bool = False,
         fused: bool = False,
+        compiled: bool = False,
     ) -> None:
         self.cfg = cfg = config if config is not None else FFFBConfig()
+        if compiled and (cfg.optimizer != "fast" or math.isinf(cfg.k_dof)):
+            raise ValueError(
+                "compiled=True (fffb.compiled) computes td-AmsProp with t-momentum: it needs "
+                f"optimizer='fast' and a finite k_dof (got {cfg.optimizer!r}, {cfg.k_dof})"
+            )
+        # fffb.compiled: the update as one compiled program (a speed option; implies the fused
+        # kernels on the steps it leaves to the code below)
+        self.compiled = compiled
+        fused = fused or compiled
         self.fused = fused  # fffb.fused kernels for the big element-wise passes (a speed option)
         self.action_low, self.action_high, self.action_dtype = action_bounds(
             action_low, action_high
@@ -491,6 +501,14 @@ class BatchedFFFB:
         s, s1 = self._obs(obs), self._obs(next_obs)
         terminated = torch.as_tensor(np.asarray(terminated, dtype=bool).reshape(n))
         reward = torch.as_tensor(np.asarray(reward, dtype=np.float64).reshape(n, 1))
+        diagnose = bool((self.steps_done % DIAGNOSE_EVERY == 0).any())
+        if self.compiled and mask is None and not diagnose:
+            # fffb.compiled: this update as one program (diagnostics steps and waiting seeds:
+            # the code below, with the fused kernels)
+            from fffb.compiled import CompiledStep
+
+            truncated_t = torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
+            return CompiledStep(self)(s, s1, reward, terminated, truncated_t)
         a = last["a"]
 
         # eq. 1: delta = r + gamma V_target(s') - V(s); V(s') = 0 at a terminal state

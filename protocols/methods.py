@@ -274,19 +274,19 @@ def batchable(name: str) -> bool:
 
 
 def kernels(name: str) -> str:
-    """The kernels a run of ``name`` is computed with: ``fused`` (:mod:`fffb.fused`, the
-    batchable method's element-wise passes compiled, unless FFFB_FUSED=0 or scalar ATen
-    kernels) or ``eager``; the same for a seed alone and in a group of any size."""
+    """The kernels a run of ``name`` is computed with (:func:`fffb.fused.default_kernels`:
+    ``FFFB_KERNELS``, by default ``fused``) for a batchable method, ``eager`` for the others;
+    the same for a seed alone and in a group of any size."""
     from fffb import fused
 
-    return "fused" if batchable(name) and fused.enabled_by_default() else "eager"
+    return fused.default_kernels() if batchable(name) else "eager"
 
 
 def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
-                 fused: bool | None = None, **overrides):  # fmt: skip
+                 fused: bool | None = None, compiled: bool | None = None, **overrides):  # fmt: skip
     """A :class:`fffb.method.BatchedFFFB` of ``seeds`` for a batchable method (row i behaves as
-    ``make(name, ..., seed=seeds[i], **overrides)``; ``fused``: see fffb.fused, None:
-    :func:`kernels`'s choice)."""
+    ``make(name, ..., seed=seeds[i], **overrides)``; ``fused`` (fffb.fused) and ``compiled``
+    (fffb.compiled), None: :func:`kernels`'s choice)."""
     from fffb.method import BatchedFFFB
 
     spec = _spec(name)
@@ -296,9 +296,12 @@ def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
     low, high = np.asarray(action_space.low), np.asarray(action_space.high)
     obs_size = int(np.prod(observation_space.shape))
     config = FFFBConfig(**{**spec.defaults, **overrides})
+    choice = kernels(name)
+    if compiled is None:
+        compiled = choice == "compiled"
     if fused is None:
-        fused = kernels(name) == "fused"
-    return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused)
+        fused = choice in ("fused", "compiled")
+    return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused, compiled=compiled)
 
 
 def register_variant(name: str, description: str, **fields: Any) -> MethodSpec:

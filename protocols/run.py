@@ -194,10 +194,11 @@ def method_overrides(spec: RunSpec) -> dict[str, Any]:
 
 def computation(spec: RunSpec) -> dict[str, Any]:
     """How ``spec``'s numbers are computed in this process, beyond its configuration: the kernels
-    of the seed-batched method (``fused``: :mod:`fffb.fused`, or ``eager``; the same for a run
-    alone and in a group of any size), ATen's CPU capability (SIMD width: AVX2 and AVX-512
-    round some functions differently) and the torch version. A seed's numbers depend on these
-    and on nothing else of the machine or the batch; ``spec.json`` records them per session."""
+    of the seed-batched method (``fused``: :mod:`fffb.fused`, ``compiled``:
+    :mod:`fffb.compiled`, or ``eager``; the same for a run alone and in a group of any size),
+    ATen's CPU capability (SIMD width: AVX2 and AVX-512 round some functions differently) and
+    the torch version. A seed's numbers depend on these and on nothing else of the machine or the
+    batch; ``spec.json`` records them per session."""
     return {
         "kernels": methods.kernels(spec.method),
         "cpu_capability": torch.backends.cpu.get_cpu_capability().lower(),
@@ -357,8 +358,8 @@ def check_config(run_dir: Path, run: Resolved, recorded: dict[str, Any] | None =
         raise StaleRunError(
             f"{what} was computed another way than this process would compute it "
             f"({_changes(old, run.computation)}); its numbers would not be this machine's. Run it "
-            "where it was computed (for kernels: FFFB_FUSED=0 selects eager, unset selects "
-            "fused), delete the run directory, or write to a new store (--out)."
+            "where it was computed (for kernels: FFFB_KERNELS=eager, fused or compiled, or "
+            "--kernels), delete the run directory, or write to a new store (--out)."
         )
 
 

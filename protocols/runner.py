@@ -533,7 +533,12 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
             address=address,
             include_dashboard=False,
             log_to_driver=False,
-            runtime_env={"env_vars": {"MUJOCO_GL": "disable"}},
+            runtime_env={
+                "env_vars": {
+                    "MUJOCO_GL": "disable",
+                    **{k: os.environ[k] for k in ("FFFB_KERNELS",) if k in os.environ},
+                }
+            },
         )
     try:
         # the progress queue is an actor: pinned to the driver's node, so that a worker node that

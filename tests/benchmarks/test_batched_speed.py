@@ -1,11 +1,12 @@
-"""Seed-batched stepping on cartpole-bullet with fffb: steps/s per seed for N = 1, 8, 15, 30 seeds
-in one batch (env stepping, acting and the online update of every seed, episode resets included),
-and the unbatched single-seed loop (FFFBAgent + one env, as protocols.train runs it), all in the
-same benchmark run.
+"""Seed-batched stepping on cartpole-bullet with fffb: ms per seed-step for N = 1, 8, 15, 30 seeds
+in one batch (env stepping, acting and the online update of every seed, episode resets included)
+with each kernel choice (eager, fused, compiled), and the unbatched single-seed loop (FFFBAgent +
+one env, eager: the agent the registry's ``methods.make`` builds; ``fffb train`` runs a seed as a
+group of one, the ``N=1 fused`` row), all in the same benchmark run.
 
 Run: PYTHONPATH=. python -m pytest tests/benchmarks/test_batched_speed.py --benchmark-only -s
-The last test prints the table (steps/s per seed, and each batch size's ratio to the unbatched
-loop). Timings on a shared machine are noisy: compare the ratios, within one run.
+The last test prints the table (ms per seed-step, and each row's throughput ratio to the
+unbatched loop). Timings on a shared machine are noisy: compare the ratios, within one run.
 """
 
 import numpy as np
@@ -16,13 +17,14 @@ import tasks
 from protocols import methods
 
 RESULTS: dict[str, tuple[int, float]] = {}  # name -> (seeds, mean seconds per step)
-ROUNDS = {1: 60, 8: 15, 15: 10, 30: 6}
+ROUNDS = {1: 100, 8: 40, 15: 20, 30: 20}
 
 
-def _batched_stepper(n: int, fused: bool = False):
+def _batched_stepper(n: int, kernels: str = "eager"):
     envs = [tasks.make("cartpole-bullet") for _ in range(n)]
     core = methods.make_batched("fffb", envs[0].observation_space, envs[0].action_space,
-                                list(range(n)), fused=fused)  # fmt: skip
+                                list(range(n)), fused=kernels != "eager",
+                                compiled=kernels == "compiled")  # fmt: skip
     obs = [env.reset(seed=i)[0] for i, env in enumerate(envs)]
 
     def step():
@@ -79,17 +81,24 @@ def test_unbatched_single_seed(benchmark):
     benchmark.extra_info["steps_per_s_per_seed"] = 1.0 / benchmark.stats.stats.mean
 
 
-@pytest.mark.parametrize(("n", "fused"), [(1, False), (8, False), (30, False), (8, True),
-                                         (15, True), (30, True)])  # fmt: skip
-def test_batched(benchmark, n, fused):
-    """fused: fffb.fused's compiled kernels (what protocols.batched uses for 2+ seeds)."""
+CASES = [(1, "eager"), (8, "eager"), (30, "eager"), (1, "fused"), (8, "fused"), (15, "fused"),
+         (30, "fused"), (1, "compiled"), (8, "compiled"), (15, "compiled"),
+         (30, "compiled")]  # fmt: skip
+
+
+@pytest.mark.parametrize(("n", "kernels"), CASES)
+def test_batched(benchmark, n, kernels):
+    """kernels: ``eager``, ``fused`` (fffb.fused's two compiled kernels: what protocols.batched
+    uses by default, for one seed too) or ``compiled`` (fffb.compiled, the update as one
+    program; its first call compiles, minutes on a fresh machine). Rounds are whole multiples of
+    the diagnostics period (fffb.method.DIAGNOSE_EVERY: those steps take the eager code)."""
     torch.set_num_threads(1)
-    step = _batched_stepper(n, fused)
-    for _ in range(3):  # the first fused call compiles
+    step = _batched_stepper(n, kernels)
+    for _ in range(3):  # the first fused or compiled call compiles
         step()
     metrics = benchmark.pedantic(step, rounds=ROUNDS[n], iterations=1, warmup_rounds=2)
     assert np.isfinite(metrics["loss_all"]).all()
-    RESULTS[f"N={n}" + (" fused" if fused else "")] = (n, benchmark.stats.stats.mean)
+    RESULTS[f"N={n} {kernels}"] = (n, benchmark.stats.stats.mean)
     benchmark.extra_info["steps_per_s_per_seed"] = 1.0 / benchmark.stats.stats.mean
     benchmark.extra_info["seed_steps_per_s"] = n / benchmark.stats.stats.mean
 
@@ -100,7 +109,7 @@ def test_report_ratio(benchmark):
     if "unbatched" not in RESULTS:
         pytest.skip("run the whole file")
     base = 1.0 / RESULTS["unbatched"][1]
-    print("\nname           ms/step   steps/s per seed   seed-steps/s   x unbatched")
+    print("\nname            ms/step   ms/seed-step   seed-steps/s   x unbatched")
     for name, (n, mean) in RESULTS.items():
-        print(f"{name:13s} {mean * 1e3:8.1f}   {1.0 / mean:16.1f}   {n / mean:12.1f}"
+        print(f"{name:14s} {mean * 1e3:8.1f}   {mean * 1e3 / n:12.2f}   {n / mean:12.1f}"
               f"   {n / mean / base:10.2f}")  # fmt: skip

@@ -1,0 +1,472 @@
+"""The online update as one compiled program (``BatchedFFFB(kernels="compiled")``).
+
+:meth:`fffb.method.BatchedFFFB.observe` (eager, or with :mod:`fffb.fused`'s two kernels) runs the
+update as a few thousand separate ATen operations per step: the forward of every part, two
+``autograd.grad`` calls, a copy of each gradient tensor into a flat buffer, the traces, td-AmsProp
+and the t-soft target. Here the same computation, from the TD error to the target update, is one
+function compiled by ``torch.compile`` (inductor's C++ backend): the gradients come from
+``torch.func.vjp`` of the losses with respect to the flat parameter buffer [N, P], so they are
+formed as flat rows and consumed by the trace and optimizer arithmetic in the same program, and the
+small products of batch-1 inputs are broadcast multiplies and reductions the compiler fuses with
+their neighbours (BLAS is slow at 1-2 rows).
+
+What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
+single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
+seed's generator before the program runs with the degrees of freedom the eager code would use;
+the program re-expresses them through its own heads (the Gamma draw's implicit-reparameterisation
+gradient, :class:`_Gamma`). Steps that measure the gradient diagnostics (every
+:data:`fffb.method.DIAGNOSE_EVERY`-th) and seeds that wait (``live``) take the eager path, which
+shares every state tensor.
+
+It is the same math as the eager code, in another order of rounding: the compiler contracts
+multiply-adds and sums in its own order, so a run computed here differs from the eager one at
+float32 rounding per step (tests/test_compiled.py states the tolerance over a few hundred steps),
+and a run records ``kernels = "compiled"``. Within the compiled path a seed's numbers do not depend
+on its batch: the seed count is a dynamic dimension (one kernel for every N >= 2, and a seed alone
+is computed as a batch of two identical rows, as :mod:`fffb.fused` does).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import torch
+
+from fffb import distributions as dist
+from fffb import invariant
+from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
+from fffb.losses import value_loss as value_loss_fn
+
+__all__ = ["CompiledStep"]
+
+
+class _Gamma(torch.autograd.Function):
+    """A Gamma(alpha) draw made outside the program, with its implicit-reparameterisation
+    gradient d sample / d alpha (``torch._standard_gamma_grad``, computed with the draw: the
+    operator has no compiled form)."""
+
+    @staticmethod
+    def forward(alpha: torch.Tensor, sample: torch.Tensor, dsample: torch.Tensor) -> torch.Tensor:
+        return sample.clone()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[2])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (dsample,) = ctx.saved_tensors
+        return grad * dsample, None, None
+
+
+def _standard_t(df: torch.Tensor, draws) -> torch.Tensor:
+    """:func:`fffb.distributions.standard_t` from its draws (x ~ N(0, 1), gamma ~ Gamma(df / 2)
+    and d gamma / d alpha), differentiable in df as there."""
+    normal, gamma, dgamma = draws
+    df = df.expand(normal.shape)
+    g = 2.0 * _Gamma.apply(0.5 * df, gamma, dgamma)
+    return normal * torch.rsqrt(g / df)
+
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """x [N, B, in] @ weight [N, out, in]^T + bias [N, out] as a broadcast multiply and a sum
+    over ``in`` (B is 1-2 here: a fusable reduction, not a BLAS call)."""
+    return (x.unsqueeze(-2) * weight.unsqueeze(1)).sum(-1) + bias.unsqueeze(1)
+
+
+def _mlp(x: torch.Tensor, layers) -> torch.Tensor:
+    for weight, bias, gain, shift in layers:
+        x = torch.nn.functional.layer_norm(_linear(x, weight, bias), (weight.shape[1],))
+        if gain is not None:
+            x = x * gain.unsqueeze(1) + shift.unsqueeze(1)
+        x = invariant.silu(x)
+    return x
+
+
+class _Heads:
+    """The parts of Fig. 4 over parameter views of a flat buffer (the compiled twin of
+    ``fffb.method._Parts``)."""
+
+    def __init__(self, core, views: dict, target: torch.Tensor | None = None) -> None:
+        self.core = core
+        views = dict(views)
+        n = next(iter(views.values())).shape[0]
+        if target is not None:
+            offset = 0
+            value = core.n_value_tensors
+            for name, shape, numel in zip(core.param_names[:value], core.param_shapes[:value],
+                                          core.layout.numels[:value], strict=True):  # fmt: skip
+                views[name] = target[:, offset : offset + numel].view(n, *shape)
+                offset += numel
+        self.views = views
+        self.depth = len(core.cfg.hidden_sizes)
+
+    def _head(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        v = self.views
+        layers = []
+        for k in range(self.depth):
+            lin, ln = f"{name}.body.body.{3 * k}", f"{name}.body.body.{3 * k + 1}"
+            layers.append((v[f"{lin}.weight"], v[f"{lin}.bias"], v.get(f"{ln}.weight"),
+                           v.get(f"{ln}.bias")))  # fmt: skip
+        return _linear(_mlp(x, layers), v[f"{name}.head.weight"], v[f"{name}.head.bias"])
+
+    def value(self, s: torch.Tensor) -> torch.Tensor:
+        return self._head("value", s).squeeze(-1)
+
+    def student_t(self, name: str, x: torch.Tensor):
+        module = getattr(self.core._template, name)
+        out = self._head(name, x)
+        n = module.out_size
+        loc = out[..., :n]
+        scale = invariant.softplus(out[..., n : 2 * n]) + module.scale_min
+        if module.learn_dof:
+            df = invariant.softplus(out[..., 2 * n :]) + module.dof_min
+        else:
+            df = module.fixed_dof.expand((*loc.shape[:-1], 1))
+        return dist.student_t(df, loc, scale)
+
+    def dynamics(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self._head("dynamics", torch.cat([z, a], dim=-1))
+
+
+def _col(d, i: int):
+    return dist.student_t(d.df[:, i : i + 1], d.loc[:, i : i + 1], d.scale[:, i : i + 1])
+
+
+def _split(flat: torch.Tensor, core) -> dict[str, torch.Tensor]:
+    """name -> [N, *shape] view of the flat parameter buffer [N, P]."""
+    views, offset, n = {}, 0, flat.shape[0]
+    for name, shape, numel in zip(core.param_names, core.param_shapes, core.layout.numels,
+                                  strict=True):  # fmt: skip
+        views[name] = flat[:, offset : offset + numel].view(n, *shape)
+        offset += numel
+    return views
+
+
+def _cat(grads, views) -> torch.Tensor:
+    """Per-tensor gradients (None: unused, zero) -> one flat [N, P] row per seed."""
+    n = next(iter(views.values())).shape[0]
+    return torch.cat([torch.zeros_like(v).reshape(n, -1) if g is None else g.reshape(n, -1)
+                      for g, v in zip(grads, views.values(), strict=True)], dim=1)  # fmt: skip
+
+
+def _segment_sums(x: torch.Tensor, numels) -> torch.Tensor:
+    """[N, P] -> [N, K]: each tensor's sum, per row."""
+    return torch.stack([t.sum(dim=1) for t in torch.split(x, numels, dim=1)], dim=1)
+
+
+def _expand(v: torch.Tensor, numels) -> torch.Tensor:
+    """[N, K] -> [N, P]: each tensor's value over its elements."""
+    return torch.cat([v[:, k : k + 1].expand(-1, m) for k, m in enumerate(numels)], dim=1)
+
+
+def _update(core, st: dict, inp: dict) -> dict:
+    """One online update of every seed (``BatchedFFFB._observe`` from eq. 1 to the t-soft
+    target, the same order of equations); writes the state tensors of ``st`` in place and returns
+    the step's outputs. ``core`` supplies only constants (configuration, layout)."""
+    cfg = core.cfg
+    flat = st["flat"]
+    n = flat.shape[0]
+    s, s1, tau = inp["s"], inp["s1"], inp["tau"]
+    a, branch = inp["a"], inp["branch"]
+    k, act_size = cfg.mc_samples, core.act_size
+    beta_a = cfg.beta_a if cfg.regularizer else 0.0
+    views = _split(flat, core)
+    target = _Heads(core, views, st["flat_target"])
+
+    # eq. 1: delta = r + gamma V_target(s') - V(s); V(s') = 0 at a terminal state
+    v_next = target.value(s1).detach().masked_fill(inp["terminated"][:, None], 0.0)
+
+    names = core.param_names
+
+    def losses(*params):
+        parts = _Heads(core, dict(zip(names, params, strict=True)))
+        values = parts.value(torch.cat([s, s1], dim=1))
+        v = values[:, :1]
+        delta = (cfg.reward_multiplier * inp["reward"]).float() + cfg.gamma * v_next - v.detach()
+        coef = coefficient(delta, tau, cfg.cap)
+        fb_all = parts.student_t("fb", torch.cat([s, s1], dim=1))
+        ff_all = parts.student_t("ff", inp["ha_feat"])
+        fb, ff = _col(fb_all, 0), _col(ff_all, 0)
+        h_fb, h_ff = dist.entropy(fb), dist.entropy(ff)
+        d = torch.linalg.vector_norm(fb.loc - ff.loc, dim=-1)
+        w = dist.mixture_ratio(h_fb, h_ff, d, cfg.beta_T)
+        if cfg.w_clip:
+            w = w.clamp(cfg.w_clip, 1.0 - cfg.w_clip)
+        if cfg.fb_first_episodes:
+            w = torch.where(inp["hold"][:, None], torch.ones_like(w), w)
+        w_used = w if cfg.grad_through_w else w.detach()
+        log_pi = dist.mixture_log_prob(w_used, dist.log_prob(fb, a), dist.log_prob(ff, a))
+        if cfg.composition == "sum":
+            log_sum = dist.log_prob(fb, inp["a_fb"]) + dist.log_prob(ff, inp["a_ff"])
+            log_pi = torch.where(branch[:, None] == 2, log_sum, log_pi)
+        a_fb = fb.loc + fb.scale * inp["y_fb"]
+        a_ff = ff.loc + ff.scale * inp["y_ff"]
+        b3 = branch[:, None, None]
+        a_graph = torch.where(b3 == 2, a_fb + a_ff, torch.where(b3 == 0, a_fb, a_ff))
+        a_cut = graph_cut(a_graph, cfg.eta)
+        hs_feat = inp["hs_feat"]
+        q = parts.student_t("encoder", torch.cat([s, hs_feat], dim=-1))
+        p = parts.student_t("prior", hs_feat)
+        z = q.loc + q.scale * _standard_t(q.df, inp["z_draws"])
+        kl_z = (dist.log_prob(q, z) - dist.log_prob(p, z)).mean(1, keepdim=True)
+        z_next = parts.dynamics(z, a_cut.expand(n, k, act_size))
+        nll_obs = -dist.log_prob(parts.student_t("decoder", z_next), s1).mean(1, keepdim=True)
+        if beta_a:
+            a_s = fb.loc + fb.scale * _standard_t(fb.df, inp["a_draws"])
+            reg_a = -dist.log_prob(ff, a_s).mean(1, keepdim=True)
+        else:
+            reg_a = torch.zeros(n, 1)
+        loss_model = model_loss(nll_obs, kl_z, reg_a, w_used, cfg.beta_z, beta_a)
+        loss_traj = traj_loss(coef, loss_model, log_pi)
+        loss_value = value_loss_fn(coef, v, delta, cfg.value_loss)
+        loss_all = loss_traj + loss_value + tau * loss_model
+        aux = {"w": w, "d": d, "h_fb": h_fb, "h_ff": h_ff, "delta": delta, "coef": coef,
+               "value": v, "loss_value": loss_value, "loss_model": loss_model,
+               "loss_traj": loss_traj, "loss_all": loss_all, "nll_obs": nll_obs, "kl_z": kl_z,
+               "reg_a": reg_a, "log_pi": log_pi, "values": values,
+               **{f"{name}_all_{key}": getattr(d_all, key) for name, d_all in
+                  (("fb", fb_all), ("ff", ff_all)) for key in ("df", "loc", "scale")}}  # fmt: skip
+        aux = {key: val.detach() for key, val in aux.items()}
+        return ((v + log_pi).sum(), loss_model.sum()), aux
+
+    (_, _), vjp, out = torch.func.vjp(losses, *views.values(), has_aux=True)
+    one, zero = torch.ones(()), torch.zeros(())
+    g_pg = _cat(vjp((one, zero)), views)  # grad (V + ln pi), each row its seed's
+    g_model = _cat(vjp((zero, one)), views)  # grad L_model
+    fb_all, ff_all = (
+        dist.student_t(*(out.pop(f"{name}_all_{key}") for key in ("df", "loc", "scale")))
+        for name in ("fb", "ff")
+    )
+    fb, ff = _col(fb_all, 0), _col(ff_all, 0)
+    v, coef, delta = out["value"], out["coef"], out["delta"]
+
+    # the traces' divergence (fffb.traces): how far the last update moved the outputs at s
+    div = torch.zeros(n, 1)
+    decay = torch.ones(n, dtype=torch.float64)
+    coef64 = coef[:, 0].double()
+    tau64 = inp["tau64"]
+    if cfg.traces:
+        base = inp["base"]
+        w_d = out["w"]
+        full = (w_d * dist.kl_approx(fb, dist.student_t(base["fb_df"], base["fb_loc"],
+                                                         base["fb_scale"]))
+                + (1.0 - w_d) * dist.kl_approx(ff, dist.student_t(base["ff_df"], base["ff_loc"],
+                                                                   base["ff_scale"]))
+                + 0.5 * (v - base["v"]).square())  # fmt: skip
+        div = torch.where(inp["same"][:, None], full, 0.0)
+        divergence = st["divergence"] + div[:, 0].double().clamp_min(0.0)
+        decay = torch.exp(-cfg.kappa * divergence)
+        st["divergence"].copy_(divergence * decay)
+        coef_value = delta[:, 0].double() if cfg.value_loss == "mse" else coef64
+        model_weight = (tau64 if cfg.trace_model else coef64 + tau64).float()[:, None]
+        g = g_pg - g_model if cfg.trace_model else g_pg
+        e1 = st["e1"] * (cfg.gamma * cfg.lambda_max1 * decay).float()[:, None] + g
+        sign = torch.sign(e1)
+        e2 = torch.maximum(st["e2"] * (cfg.gamma * cfg.lambda_max2 * decay).float()[:, None]
+                           * sign, e1.abs()) * sign  # fmt: skip
+        st["e1"].copy_(e1)
+        st["e2"].copy_(e2)
+        grad = g_model * model_weight + e2 * (-coef64).float()[:, None]
+        if cfg.value_loss == "mse":
+            nv = core.n_value
+            fix = e2[:, :nv] * (coef64 - coef_value).float()[:, None]
+            grad = torch.cat([grad[:, :nv] + fix, grad[:, nv:]], dim=1)
+    else:
+        # grad L_all = -c grad(V + ln pi) + (c + tau) grad L_model (eq. 32; "mse": -delta grad V)
+        c = coef[:, :1]
+        grad = g_pg * (-c) + g_model * (c + inp["tau"])
+        if cfg.value_loss == "mse":
+            nv = core.n_value
+            fix = g_pg[:, :nv] * (c - delta)
+            grad = torch.cat([grad[:, :nv] + fix, grad[:, nv:]], dim=1)
+
+    # td-AmsProp (fffb.optim.BatchedTDAmsProp.step; k_dof finite)
+    beta1, beta2 = cfg.betas
+    numels = core.layout.numels
+    exp_avg_sq = st["exp_avg_sq"] * beta2 + grad * grad * (1.0 - beta2)
+    st["exp_avg_sq"].copy_(exp_avg_sq)
+    if cfg.amsgrad:
+        second = torch.maximum(st["max_exp_avg_sq"] * cfg.amsgrad, exp_avg_sq)
+        st["max_exp_avg_sq"].copy_(second)
+    else:
+        second = exp_avg_sq
+    gv = grad / (second.sqrt() / inp["bc2_sqrt"] + cfg.eps)
+    exp_avg = st["exp_avg"]
+    sq = _segment_sums((gv - exp_avg).square(), numels)
+    dim = core.optimizer.dim
+    dof = core.optimizer.dof
+    wt = (dim + dof) / (sq + dof)
+    w_t = st["w_t"]
+    betaw = w_t / (w_t + wt)
+    st["w_t"].copy_((w_t + wt) * beta1)
+    b = _expand(betaw, numels)
+    new_avg = exp_avg * b + gv * (1.0 - b)
+    st["exp_avg"].copy_(new_avg)
+    new_flat = flat + new_avg * inp["step_size"]
+    st["flat"].copy_(new_flat)
+
+    # t-soft update of V_target toward V (fffb.traces.BatchedTSoft.update)
+    nv = core.n_value
+    source, bar = new_flat[:, :nv], st["flat_target"]
+    diff = source - bar
+    tsoft = core.target
+    if math.isinf(tsoft.nu):
+        st["flat_target"].copy_(bar + diff * tsoft.tau)
+    else:
+        vnumels = core.value_layout.numels
+        delta_sq = diff * diff
+        ratio = delta_sq / (st["sigma2"] + tsoft.eps)
+        mean_ratio = _segment_sums(ratio, vnumels) / tsoft.counts
+        wk = (tsoft.nu + 1.0) / (tsoft.nu + mean_ratio)
+        rate = wk / (st["weight_sum"] + wk)
+        st["flat_target"].copy_(bar + diff * _expand(rate, vnumels))
+        st["sigma2"].copy_(st["sigma2"] * (1.0 - tsoft.tau)
+                           + delta_sq * _expand(wk, vnumels) * tsoft.tau)  # fmt: skip
+        st["weight_sum"].copy_((st["weight_sum"] + wk) * (1.0 - tsoft.tau))
+
+    out["decay"], out["div"] = decay, div
+    out["v_next"] = v_next
+    for key in ("df", "loc", "scale"):
+        out[f"fb_{key}"] = getattr(fb_all, key)[:, 1:]
+        out[f"ff_{key}"] = getattr(ff_all, key)[:, 1:]
+        out[f"fb0_{key}"] = getattr(fb, key)
+        out[f"ff0_{key}"] = getattr(ff, key)
+    out["values"] = out["values"][:, 1:]
+    return out
+
+
+_PROGRAMS: dict[tuple, object] = {}
+
+
+def _program(core):
+    """The compiled :func:`_update` for ``core``'s configuration and sizes. :func:`_update` reads
+    only constants of the core (configuration, layout, the t-soft and optimizer constants), all
+    fixed by these, so every core of the same key shares one program (and its compiled code:
+    a group that splits or shrinks does not compile again)."""
+    key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
+    if key not in _PROGRAMS:
+
+        def program(st: dict, inp: dict) -> dict:
+            return _update(core, st, inp)
+
+        _PROGRAMS[key] = torch.compile(program, fullgraph=True)
+    return _PROGRAMS[key]
+
+
+def _draws(d, k: int, gens, rows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The draws of ``fffb.method._rsample`` (x ~ N(0, 1), gamma ~ Gamma(df / 2)) per seed, from
+    each seed's generator in the eager code's order, and d gamma / d alpha, as [N, k, D]."""
+    n, _, size = d.loc.shape
+    normal, gamma = torch.ones(n, k, size), torch.ones(n, k, size)
+    alpha = (0.5 * d.df).expand(n, k, size)
+    for i in rows:
+        gen = gens[i]
+        normal[i] = torch.randn((k, 1, size), generator=gen).reshape(k, size)
+        gamma[i] = torch._standard_gamma(alpha[i].reshape(k, 1, size), generator=gen).reshape(
+            k, size
+        )
+    return normal, gamma, torch._standard_gamma_grad(alpha.contiguous(), gamma)
+
+
+class CompiledStep:
+    """``BatchedFFFB._observe`` through the compiled program (see the module docstring): builds
+    the program's inputs from the core's state, runs it, and finishes the step as the eager
+    code does (target, temperature, the state for the next step's traces, metrics)."""
+
+    STATE = ("flat", "flat_target", "opt.exp_avg", "opt.exp_avg_sq", "opt.max_exp_avg_sq",
+             "opt.w_t", "traces.e1", "traces.e2", "traces.divergence", "target.sigma2",
+             "target.weight_sum")  # fmt: skip
+
+    def __init__(self, core) -> None:
+        self.core = core
+
+    def _state(self) -> dict[str, torch.Tensor]:
+        c = self.core
+        return {"flat": c.flat, "flat_target": c.flat_target, "exp_avg": c.optimizer.exp_avg,
+                "exp_avg_sq": c.optimizer.exp_avg_sq,
+                "max_exp_avg_sq": c.optimizer.max_exp_avg_sq, "w_t": c.optimizer.w_t,
+                "e1": c.traces.e1, "e2": c.traces.e2, "divergence": c.traces.divergence,
+                "sigma2": c.target.sigma2, "weight_sum": c.target.weight_sum}  # fmt: skip
+
+    def __call__(self, s, s1, reward, terminated, truncated):
+        from fffb.method import METRICS
+
+        core, cfg, last, n = self.core, self.core.cfg, self.core.last, self.core.n
+        rows = range(n)
+        tau64 = core.temperature.value
+        opt = core.optimizer
+        opt.step_count += 1
+        bc1 = 1.0 - invariant.scalar_pow(cfg.betas[0], opt.step_count)
+        bc2 = 1.0 - invariant.scalar_pow(cfg.betas[1], opt.step_count)
+        parts = core.parts
+        with torch.no_grad():
+            hs_feat = parts.features(last["hs"])
+            q = parts.student_t("encoder", torch.cat([s, hs_feat], dim=-1))
+            z_draws = _draws(q, cfg.mc_samples, core.gens, rows)
+            inp = {"s": s, "s1": s1, "reward": reward, "terminated": terminated,
+                   "tau": tau64.float()[:, None], "tau64": tau64, "a": last["a"],
+                   "branch": last["branch"], "y_fb": last["y_fb"], "y_ff": last["y_ff"],
+                   "a_fb": last["a_fb"], "a_ff": last["a_ff"], "hs_feat": hs_feat,
+                   "ha_feat": parts.features(torch.cat([last["ha"], core.ha], dim=1)),
+                   "z_draws": z_draws,
+                   "bc2_sqrt": bc2.sqrt().float()[:, None],
+                   "step_size": (-cfg.lr / bc1).float()[:, None],
+                   "hold": core.episodes_done < cfg.fb_first_episodes,
+                   "same": core.has_base & (core.base["s"] == s).flatten(1).all(1),
+                   "base": dict(core.base)}  # fmt: skip
+            if cfg.regularizer and cfg.beta_a:
+                fb = parts.student_t("fb", s)
+                inp["a_draws"] = _draws(fb, cfg.mc_samples, core.gens, rows)
+            st = self._state()
+            out = _run(_program(core), st, inp)
+        core.temperature.update(out["delta"][:, 0])
+        core.base = {"s": s1, "v": out["values"],
+                     **{f"fb_{k}": out[f"fb_{k}"] for k in ("df", "loc", "scale")},
+                     **{f"ff_{k}": out[f"ff_{k}"] for k in ("df", "loc", "scale")}}  # fmt: skip
+        core.has_base.fill_(True)
+        core.has_last.fill_(False)
+        fb = dist.student_t(out["fb0_df"], out["fb0_loc"], out["fb0_scale"])
+        ff = dist.student_t(out["ff0_df"], out["ff0_loc"], out["ff0_scale"])
+        due = torch.zeros(n, dtype=torch.bool)
+        diagnostics = core._diagnostics(
+            fb, ff, out["coef"], tau64, reward, out["value"], out["v_next"], terminated,
+            truncated, due, None,
+        )  # fmt: skip
+        ended = terminated | torch.as_tensor(truncated)
+        core.episodes_done += ended.to(torch.int64)
+        out["tau"] = tau64.float()[:, None]
+        out["decay"] = out["decay"].float()
+        table = torch.cat([out[k].reshape(n, 1).float() for k in (
+            "w", "d", "h_fb", "h_ff", "delta", "coef", "tau", "value", "loss_value",
+            "loss_model", "loss_traj", "loss_all", "nll_obs", "kl_z", "reg_a", "log_pi",
+            "decay", "div")], dim=1).double().numpy()  # fmt: skip
+        return {**{name: table[:, j] for j, name in enumerate(METRICS)}, **diagnostics}
+
+
+def _mark_dynamic(tree) -> None:
+    for t in torch.utils._pytree.tree_leaves(tree):
+        if isinstance(t, torch.Tensor) and t.dim() >= 1:
+            torch._dynamo.maybe_mark_dynamic(t, 0)
+
+
+def _run(program, st: dict, inp: dict) -> dict:
+    """``program(st, inp)``; a one-seed batch runs as two identical rows (the kernel every larger
+    batch takes: :func:`fffb.fused._two_rows`), and row 0 of the state is copied back."""
+    if next(iter(st.values())).shape[0] != 1:
+        _mark_dynamic((st, inp))
+        return program(st, inp)
+
+    def pad(t):
+        if isinstance(t, torch.Tensor) and t.dim() >= 1 and t.shape[0] == 1:
+            return t.expand(2, *t.shape[1:]).clone()
+        return t
+
+    st2 = {k: pad(v) for k, v in st.items()}
+    inp2 = torch.utils._pytree.tree_map(pad, inp)
+    _mark_dynamic((st2, inp2))
+    out = program(st2, inp2)
+    for k, v in st.items():
+        v.copy_(st2[k][:1])
+    return {k: v[:1] for k, v in out.items()}
