@@ -90,7 +90,8 @@ CASES = [(1, "eager"), (8, "eager"), (30, "eager"), (1, "fused"), (8, "fused"), 
 def test_batched(benchmark, n, kernels):
     """kernels: ``eager``, ``fused`` (fffb.fused's two compiled kernels: what protocols.batched
     uses by default, for one seed too) or ``compiled`` (fffb.compiled, the update as one
-    program; its first call compiles, minutes on a fresh machine). Rounds are whole multiples of
+    program; its first call compiles, minutes on a fresh machine, and a new seed count may compile
+    again). Rounds are whole multiples of
     the diagnostics period (fffb.method.DIAGNOSE_EVERY: those steps take the eager code)."""
     torch.set_num_threads(1)
     step = _batched_stepper(n, kernels)

@@ -1,0 +1,92 @@
+"""The learner alone (act + observe of fffb on synthetic cart-pole-sized observations, no env):
+ms per seed-step of each kernel choice at N = 1, 8, 15, 30 seeds, in one process, interleaved,
+and each row's throughput as a ratio to the eager single-seed step.
+
+Run: PYTHONPATH=. python tests/benchmarks/learner_speed.py [--pause PID,PID,...]
+
+Every path is warmed up first (``compiled`` compiles: minutes on a fresh machine, and again for
+each new seed count), then each is timed twice, interleaved; a row is the better of its two
+means (the mean counts the steps that measure the diagnostics, every
+``fffb.method.DIAGNOSE_EVERY``-th, which take the eager code). ``--pause`` stops the given
+processes (SIGSTOP) while timing and resumes them (SIGCONT) after, e.g. a training run beside.
+"""
+
+import argparse
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+import torch
+
+from fffb.method import BatchedFFFB
+
+CASES = [(1, "eager"), (1, "fused"), (1, "compiled"), (8, "fused"), (8, "compiled"),
+         (15, "fused"), (15, "compiled"), (30, "fused"), (30, "compiled")]  # fmt: skip
+ROUNDS = {1: 200, 8: 60, 15: 40, 30: 40}
+
+
+def stepper(n: int, kernels: str):
+    core = BatchedFFFB(5, np.array([-1.0]), np.array([1.0]), list(range(n)),
+                       fused=kernels != "eager", compiled=kernels == "compiled")  # fmt: skip
+    rng = np.random.default_rng(0)
+    state = {"obs": rng.normal(size=(n, 5)).astype(np.float32)}
+
+    def step():
+        obs = state["obs"]
+        action = core.act(obs)
+        nxt = rng.normal(size=(n, 5)).astype(np.float32)
+        core.observe(obs, action, np.ones(n), nxt, np.zeros(n, bool), np.zeros(n, bool))
+        state["obs"] = nxt
+
+    return step
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--pause", default="", help="PIDs to stop while timing, comma-separated")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    pids = [int(p) for p in args.pause.split(",") if p]
+    steppers = {}
+    start = time.time()
+    for case in CASES:
+        steppers[case] = step = stepper(*case)
+        for _ in range(25):  # a diagnostics step, and the compile
+            step()
+    print(f"warm-up {time.time() - start:.0f} s", flush=True)
+
+    def resume(*_):
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        sys.exit(1)
+
+    signal.signal(signal.SIGTERM, resume)
+    means: dict = {}
+    try:
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+        for _ in range(2):
+            for case, step in steppers.items():
+                times = []
+                for _ in range(ROUNDS[case[0]]):
+                    t = time.perf_counter()
+                    step()
+                    times.append(time.perf_counter() - t)
+                means.setdefault(case, []).append(float(np.mean(times)))
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+    base = min(means[(1, "eager")])
+    print("| seeds N | kernels | ms per step | ms per seed-step | x eager single seed |")
+    print("| --- | --- | --- | --- | --- |")
+    for (n, kernels), values in means.items():
+        mean = min(values)
+        print(f"| {n} | {kernels} | {mean * 1e3:.1f} | {mean * 1e3 / n:.2f} | "
+              f"{base / (mean / n):.2f} |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
