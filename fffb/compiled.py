@@ -1,14 +1,18 @@
-"""The online update as one compiled program (``BatchedFFFB(kernels="compiled")``).
+"""The online update as one compiled program (``BatchedFFFB(compiled=True)``; ``--kernels
+compiled`` or ``FFFB_KERNELS=compiled`` for runs).
 
 :meth:`fffb.method.BatchedFFFB.observe` (eager, or with :mod:`fffb.fused`'s two kernels) runs the
 update as a few thousand separate ATen operations per step: the forward of every part, two
 ``autograd.grad`` calls, a copy of each gradient tensor into a flat buffer, the traces, td-AmsProp
 and the t-soft target. Here the same computation, from the TD error to the target update, is one
-function compiled by ``torch.compile`` (inductor's C++ backend): the gradients come from
-``torch.func.vjp`` of the losses with respect to the flat parameter buffer [N, P], so they are
-formed as flat rows and consumed by the trace and optimizer arithmetic in the same program, and the
-small products of batch-1 inputs are broadcast multiplies and reductions the compiler fuses with
-their neighbours (BLAS is slow at 1-2 rows).
+function compiled by ``torch.compile`` (inductor's C++ backend): the two gradients come from
+``torch.func.vjp`` of the losses with respect to each parameter tensor (views of the flat buffer
+[N, P]), are gathered into flat rows and consumed by the trace and optimizer arithmetic in the
+same program, and the small products of batch-1 inputs are broadcast multiplies and reductions the
+compiler fuses with their neighbours (BLAS is slow at 1-2 rows). Measured (README, "How long it
+takes here"): faster than the other paths for one seed and groups of 8, slower than the fused
+kernels for 15 and 30 seeds, where the compiler forms each weight's gradient in a scalar loop
+indexed over the flat row.
 
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
 single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
@@ -374,10 +378,6 @@ class CompiledStep:
     """``BatchedFFFB._observe`` through the compiled program (see the module docstring): builds
     the program's inputs from the core's state, runs it, and finishes the step as the eager
     code does (target, temperature, the state for the next step's traces, metrics)."""
-
-    STATE = ("flat", "flat_target", "opt.exp_avg", "opt.exp_avg_sq", "opt.max_exp_avg_sq",
-             "opt.w_t", "traces.e1", "traces.e2", "traces.divergence", "target.sigma2",
-             "target.weight_sum")  # fmt: skip
 
     def __init__(self, core) -> None:
         self.core = core
