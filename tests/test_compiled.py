@@ -13,6 +13,8 @@ largest parameter difference of 9.8e-4 and an action difference of 5e-5. The bou
 an order of magnitude above that.
 """
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -38,12 +40,13 @@ def test_kernels_follow_fffb_kernels(monkeypatch):
         methods.kernels("fffb")
 
 
-def test_cli_takes_a_kernels_option():
+def test_cli_kernels_option_sets_fffb_kernels_for_the_workers(monkeypatch, tmp_path):
     from fffb import cli
 
-    args = cli.build_parser().parse_args(["train", "--task", "x", "--out", "o", "--kernels",
-                                          "compiled"])  # fmt: skip
-    assert args.kernels == "compiled"
+    monkeypatch.setenv("FFFB_KERNELS", "eager")
+    # a protocol that does not exist: the command fails, after the option took effect
+    assert cli.main(["run", str(tmp_path / "missing.toml"), "--kernels", "compiled"]) == 2
+    assert os.environ["FFFB_KERNELS"] == "compiled"
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["run", "p.toml", "--kernels", "fast"])
 
