@@ -461,6 +461,18 @@ def spec_final(spec, episodes) -> float:
     return tasks.get(spec.task).success.final_score(episodes["score"].tolist())
 
 
+def _add_kernels_option(p: argparse.ArgumentParser) -> None:
+    """``--kernels`` (``fffb train``, ``fffb run``): :data:`fffb.fused.KERNELS`."""
+    p.add_argument(
+        "--kernels",
+        choices=("eager", "fused", "compiled"),
+        default=None,
+        help="how the FB/FF method's update is computed (default: $FFFB_KERNELS, else fused; "
+        "compiled: the whole update as one torch.compile program, which takes minutes to "
+        "compile once per machine and is faster for one seed and small groups)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fffb", description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -501,14 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a method config field (JSON value), repeatable",
     )
     p.add_argument("--max-episode-steps", type=int, default=None)
-    p.add_argument(
-        "--kernels",
-        choices=("eager", "fused", "compiled"),
-        default=None,
-        help="how the FB/FF method's update is computed (default: $FFFB_KERNELS, else fused; "
-        "compiled: the whole update as one torch.compile program, which takes minutes to "
-        "compile once per machine and is faster for one seed and small groups)",
-    )
+    _add_kernels_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("run", help="run a protocol (a sweep), skipping runs already done")
@@ -535,14 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="one process per run (default: the seeds of a batchable method train as one batch)",
     )
     p.add_argument("--backend", choices=["local", "ray"], default="local")
-    p.add_argument(
-        "--kernels",
-        choices=("eager", "fused", "compiled"),
-        default=None,
-        help="how the FB/FF method's update is computed (default: $FFFB_KERNELS, else fused; "
-        "compiled: the whole update as one torch.compile program, which takes minutes to "
-        "compile once per machine and is faster for one seed and small groups)",
-    )
+    _add_kernels_option(p)
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_run)
