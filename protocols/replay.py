@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -52,10 +54,12 @@ def replay(
     *,
     checkpoint: Path | None = None,
     until: int | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> pd.DataFrame:
     """Replay the run of ``run_dir`` up to episode ``until`` (default: the end of ``log``) and
     return the per-step rows of the episodes in ``log``; raise :class:`ReplayMismatch` at the
-    first episode whose steps or score differ from the stored one."""
+    first episode whose steps or score differ from the stored one. ``progress``, if given, is
+    called with one line per replayed episode."""
     import fffb.method
     from protocols.spec import import_plugins
 
@@ -118,6 +122,12 @@ def replay(
                         f"episode {episode}: replayed {steps} steps, score {score}; stored "
                         f"{int(want['steps'])} steps, score {float(want['score'])}"
                     )
+            if progress is not None:
+                check = "as stored" if episode in stored.index else "not stored"
+                progress(
+                    f"episode {episode}/{until - 1}: {steps} steps, score {score:g} ({check})"
+                    + (", logged" if logging else "")
+                )
             episode += 1
     finally:
         fffb.method.DIAGNOSE_EVERY = every
@@ -152,7 +162,12 @@ def main(argv: list[str] | None = None) -> int:
         help="start from this checkpoint of the run (default: episode 0)",
     )
     args = parser.parse_args(argv)
-    steps = replay(args.run_dir, args.log, checkpoint=args.checkpoint)
+    steps = replay(
+        args.run_dir,
+        args.log,
+        checkpoint=args.checkpoint,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     steps.to_parquet(args.out)
     print(

@@ -24,7 +24,8 @@ def stored(tmp_path_factory):
 
 def test_a_run_of_a_group_replays_alone_and_logs_every_step(stored):
     run = stored[1]
-    steps = replay_mod.replay(run, range(1, 3))
+    lines: list[str] = []
+    steps = replay_mod.replay(run, range(1, 3), progress=lines.append)
     episodes = pd.read_parquet(run / "episodes.parquet").set_index("episode")
     assert sorted(steps["episode"].unique()) == [1, 2]
     for ep, rows in steps.groupby("episode"):
@@ -34,6 +35,10 @@ def test_a_run_of_a_group_replays_alone_and_logs_every_step(stored):
     # the gradient norms a training run samples every DIAGNOSE_EVERY-th update: every step here
     assert np.isfinite(steps["g_pg_fb"]).all() and np.isfinite(steps["g_eta_ff"]).all()
     assert {"w", "H_fb", "coef", "obs_0", "action_0"} <= set(steps.columns)
+    # one progress line per replayed episode, each checked against the store
+    assert len(lines) == 3 and lines[0].startswith("episode 0/2: ")
+    assert all("(as stored)" in line for line in lines)
+    assert "logged" not in lines[0] and lines[2].endswith(", logged")
     import fffb.method
 
     assert fffb.method.DIAGNOSE_EVERY == 20  # restored
