@@ -34,7 +34,7 @@ import pandas as pd
 from protocols import store
 from reports import metrics
 
-__all__ = ["LONG", "WINDOW", "early_table", "long_table", "main"]
+__all__ = ["LONG", "WINDOW", "NoFinishedRuns", "early_table", "long_table", "main"]
 
 #: the training episodes (0-based, inclusive) over which w and the score are averaged (stage 1)
 WINDOW = (15, 29)
@@ -42,6 +42,10 @@ WINDOW = (15, 29)
 #: window of "reached" and "collapse", and the shortest runs it is made for
 FINAL_WINDOW, THRESHOLD, OBVIOUS_BELOW, TRAILING = 30, 950.0, 500.0, 10
 LONG = 100
+
+
+class NoFinishedRuns(ValueError):
+    """The store has no finished run to tabulate."""
 
 
 def _boot_mean(x: np.ndarray) -> tuple[float, float]:
@@ -53,6 +57,11 @@ def _boot_mean(x: np.ndarray) -> tuple[float, float]:
 def _done(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
     """The done runs, their episodes, and the methods in the protocol's order."""
     res = store.load(results_dir, include_incomplete=False)
+    if res.runs.empty:
+        raise NoFinishedRuns(
+            f"{results_dir}: no finished runs yet (`fffb status {results_dir}` shows how far "
+            "they are; resume them with the same `fffb run` command)"
+        )
     done = res.runs[res.runs["status"] == "done"]
     episodes = res.episodes[res.episodes["run_id"].isin(done["run_id"])]
     order = list(dict.fromkeys(done["method"]))
@@ -256,7 +265,10 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out) if args.out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
-    table = early_table(root)
+    try:
+        table = early_table(root)
+    except NoFinishedRuns as exc:
+        parser.exit(1, f"{exc}\n")
     table.to_csv(out / "sensitivity.csv", index=False)
     figure(table).savefig(out / "sensitivity.png", dpi=100, metadata={"Software": None})
     print(markdown(table))

@@ -78,3 +78,15 @@ def test_the_report_draws_the_diagnostics_and_each_late_collapse(tmp_path):
     assert any(n.endswith("fffb-diagnostics.png") for n in figures)
     assert any(n.endswith("fffb-collapses.png") for n in figures)
     assert "fell below half of it" in (tmp_path / "report" / "report.md").read_text()
+
+
+def test_a_store_without_finished_runs_says_so(tmp_path, capsys):
+    _run(tmp_path, "fffb", 0, np.zeros(EPISODES), np.ones(EPISODES))
+    for done in tmp_path.glob(f"*/{store.DONE}"):
+        done.unlink()  # the run is unfinished
+    with pytest.raises(sensitivity.NoFinishedRuns, match="no finished runs yet"):
+        sensitivity.long_table(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        sensitivity.main([str(tmp_path), "--out", str(tmp_path / "report")])
+    assert exit_.value.code == 1
+    assert f"fffb status {tmp_path}" in capsys.readouterr().err
