@@ -41,6 +41,7 @@ from fffb import distributions as dist
 from fffb import invariant
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
+from fffb.method import _col, _Parts
 
 __all__ = ["CompiledStep"]
 
@@ -88,54 +89,24 @@ def _mlp(x: torch.Tensor, layers) -> torch.Tensor:
     return x
 
 
-class _Heads:
-    """The parts of Fig. 4 over parameter views of a flat buffer (the compiled twin of
-    ``fffb.method._Parts``)."""
+class _Heads(_Parts):
+    """:class:`fffb.method._Parts` over parameter views of the flat buffers, with the batch-1
+    linear layers as a broadcast multiply and a sum (no reservoirs: the program receives the ESN
+    features). ``target``: the t-soft target's flat row, which replaces the value head's views."""
 
     def __init__(self, core, views: dict, target: torch.Tensor | None = None) -> None:
-        self.core = core
         views = dict(views)
-        n = next(iter(views.values())).shape[0]
         if target is not None:
-            offset = 0
+            n, offset = target.shape[0], 0
             value = core.n_value_tensors
             for name, shape, numel in zip(core.param_names[:value], core.param_shapes[:value],
                                           core.layout.numels[:value], strict=True):  # fmt: skip
                 views[name] = target[:, offset : offset + numel].view(n, *shape)
                 offset += numel
-        self.views = views
-        self.depth = len(core.cfg.hidden_sizes)
+        super().__init__(core._template, views, {}, core.cfg)
 
     def _head(self, name: str, x: torch.Tensor) -> torch.Tensor:
-        v = self.views
-        layers = []
-        for k in range(self.depth):
-            lin, ln = f"{name}.body.body.{3 * k}", f"{name}.body.body.{3 * k + 1}"
-            layers.append((v[f"{lin}.weight"], v[f"{lin}.bias"], v.get(f"{ln}.weight"),
-                           v.get(f"{ln}.bias")))  # fmt: skip
-        return _linear(_mlp(x, layers), v[f"{name}.head.weight"], v[f"{name}.head.bias"])
-
-    def value(self, s: torch.Tensor) -> torch.Tensor:
-        return self._head("value", s).squeeze(-1)
-
-    def student_t(self, name: str, x: torch.Tensor):
-        module = getattr(self.core._template, name)
-        out = self._head(name, x)
-        n = module.out_size
-        loc = out[..., :n]
-        scale = invariant.softplus(out[..., n : 2 * n]) + module.scale_min
-        if module.learn_dof:
-            df = invariant.softplus(out[..., 2 * n :]) + module.dof_min
-        else:
-            df = module.fixed_dof.expand((*loc.shape[:-1], 1))
-        return dist.student_t(df, loc, scale)
-
-    def dynamics(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return self._head("dynamics", torch.cat([z, a], dim=-1))
-
-
-def _col(d, i: int):
-    return dist.student_t(d.df[:, i : i + 1], d.loc[:, i : i + 1], d.scale[:, i : i + 1])
+        return _linear(_mlp(x, self.mlps[name]), *self.heads[name])
 
 
 def _split(flat: torch.Tensor, core) -> dict[str, torch.Tensor]:

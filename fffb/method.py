@@ -106,7 +106,8 @@ def _seed_generators(seed: int) -> tuple[torch.Generator, torch.Generator, np.ra
 
 class _Parts:
     """Batched forward passes of the parts of Fig. 4 over parameter views [N, ...], named as in
-    :class:`FFFBNetworks` (``views``: parameters, ``buffers``: reservoirs)."""
+    :class:`FFFBNetworks` (``views``: parameters, ``buffers``: reservoirs; empty for parts
+    that only compute the heads)."""
 
     def __init__(self, template: FFFBNetworks, views, buffers, cfg: FFFBConfig) -> None:
         self.views, self.buffers, self.cfg = views, buffers, cfg
@@ -129,7 +130,7 @@ class _Parts:
             name: [(buffers[f"{name}.w_in{i}"], buffers[f"{name}.w{i}"], buffers[f"{name}.b{i}"])
                    for i in range(cfg.esn_layers)]
             for name in ("esn_s", "esn_a")
-        }  # fmt: skip
+        } if buffers else {}  # fmt: skip
 
     def _head(self, name: str, x: torch.Tensor) -> torch.Tensor:
         return batched_linear(batched_mlp(x, self.mlps[name]), *self.heads[name])
