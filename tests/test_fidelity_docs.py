@@ -51,3 +51,31 @@ def test_the_snake_tables_are_rebuilt_from_the_committed_results(name):
     section = load_section(store)
     assert len(section.done) == 4  # the protocol's 4 seeds, all finished
     assert _block(DOC.read_text(), name) == build(policies, section)
+
+
+COLLAPSES = ROOT / "reference-results" / "collapses"
+STEP_TABLES = {
+    "collapse-fffb-seed7": ("sensitivity-cartpole-fffb-seed7-ep50-58", {}),
+    "late-collapse-traces-off-seed3": ("sensitivity-cartpole-fffb-traces-off-seed3-ep160-166",
+                                       {"obs": (0,)}),
+    "late-collapse-traces-off-seed3-bins": (
+        "sensitivity-cartpole-fffb-traces-off-seed3-ep160-166",
+        {"obs": (0,), "episodes": range(162, 163), "bins": 100},
+    ),
+    "late-collapse-traces-off-seed6": ("sensitivity-cartpole-fffb-traces-off-seed6-ep165-168",
+                                       {"obs": (0,)}),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(STEP_TABLES))
+def test_the_collapse_tables_are_rebuilt_from_the_committed_replay_logs(name):
+    import pandas as pd
+
+    from reports import steps
+
+    log, options = STEP_TABLES[name]
+    path = COLLAPSES / f"{log}.parquet"
+    if not path.exists():
+        pytest.fail(f"{path.relative_to(ROOT)} is missing: docs/fidelity.md quotes it")
+    table = steps.table(pd.read_parquet(path), **options)
+    assert _block(DOC.read_text(), name) == steps.markdown(table)
