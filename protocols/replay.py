@@ -31,7 +31,7 @@ from protocols import methods, store
 from protocols import run as run_mod
 from protocols.run import RunSpec
 
-__all__ = ["ReplayMismatch", "main", "replay"]
+__all__ = ["ReplayMismatch", "episode_range", "main", "replay"]
 
 
 class ReplayMismatch(RuntimeError):
@@ -135,15 +135,22 @@ def replay(
     return pd.DataFrame(out)
 
 
-def _range(text: str) -> range:
-    lo, _, hi = text.partition("-")
-    try:
-        start, stop = int(lo), int(hi or lo) + 1
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--log takes A-B or A (episodes), got {text!r}") from None
-    if start < 0 or stop <= start:
-        raise argparse.ArgumentTypeError(f"--log {text!r}: an empty or negative range")
-    return range(start, stop)
+def episode_range(option: str) -> Callable[[str], range]:
+    """An argparse ``type`` for ``option``: ``A-B`` (episodes A to B, inclusive) or ``A``."""
+
+    def parse(text: str) -> range:
+        lo, _, hi = text.partition("-")
+        try:
+            start, stop = int(lo), int(hi or lo) + 1
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{option} takes A-B or A (episodes), got {text!r}"
+            ) from None
+        if start < 0 or stop <= start:
+            raise argparse.ArgumentTypeError(f"{option} {text!r}: an empty or negative range")
+        return range(start, stop)
+
+    return parse
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,7 +160,9 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("run_dir", type=Path, help="a stored run's directory")
-    parser.add_argument("--log", type=_range, required=True, help="episodes to log, A-B")
+    parser.add_argument(
+        "--log", type=episode_range("--log"), required=True, help="episodes to log, A-B"
+    )
     parser.add_argument("--out", type=Path, required=True, help="per-step rows (.parquet)")
     parser.add_argument(
         "--checkpoint",

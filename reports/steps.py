@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from protocols.replay import episode_range
+
 __all__ = ["figure", "main", "markdown", "table"]
 
 #: the figure's rolling-mean window (steps) and the floor of its log axes (zeros are drawn there)
@@ -189,17 +191,6 @@ def figure(steps: pd.DataFrame, *, episodes: range | None = None, obs: tuple[int
     return fig
 
 
-def _range(text: str) -> range:
-    lo, _, hi = text.partition("-")
-    try:
-        start, stop = int(lo), int(hi or lo) + 1
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--episodes takes A-B or A, got {text!r}") from None
-    if start < 0 or stop <= start:
-        raise argparse.ArgumentTypeError(f"--episodes {text!r}: an empty or negative range")
-    return range(start, stop)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m reports.steps",
@@ -207,7 +198,9 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("steps", type=Path, help="a replay's per-step log (.parquet)")
-    parser.add_argument("--episodes", type=_range, default=None, help="A-B: only these")
+    parser.add_argument(
+        "--episodes", type=episode_range("--episodes"), default=None, help="A-B: only these"
+    )
     parser.add_argument("--bins", type=int, default=None, help="rows of B steps, not episodes")
     parser.add_argument("--obs", type=int, nargs="*", default=(), help="observation indices")
     parser.add_argument("--figure", type=Path, default=None, help="also draw the steps (PNG)")
