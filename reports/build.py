@@ -240,6 +240,37 @@ def _ablation(w: _Writer, s: Section, reps: int, seed: int) -> None:
         )
 
 
+def _sensitivity(w: _Writer, s: Section) -> None:
+    """The sensitivity study's tables and figures (``reports.sensitivity``), for a protocol that
+    imports its variants (``protocols.sensitivity``)."""
+    if "protocols.sensitivity" not in (s.protocol or {}).get("imports", ()):
+        return
+    from reports import sensitivity
+
+    if s.done.empty:
+        return
+    w.add(
+        Heading("Sensitivity study", 3),
+        Text(
+            f"The study's pre-declared metrics (reports.sensitivity; docs/fidelity.md). Stage 1: "
+            f"a run is FF-dominant when its mean w over episodes {sensitivity.WINDOW[0]}-"
+            f"{sensitivity.WINDOW[1]} is below 0.5. Stage 2 (runs of at least "
+            f"{sensitivity.LONG} episodes): success (both readings), reaching the threshold "
+            "(trailing 10-episode mean), late collapses (after reaching, that mean below half "
+            "the threshold), final w."
+        ),
+    )
+    early = sensitivity.early_table(s.path)
+    w.table(early, "sensitivity-stage-1", display=sensitivity.display(early))
+    w.figure(sensitivity.figure(early), "sensitivity-stage-1",
+             "Stage 1: FF-dominant share and mean score per variant.")  # fmt: skip
+    long = sensitivity.long_table(s.path)
+    if len(long):
+        w.table(long, "sensitivity-stage-2", display=sensitivity.long_display(long))
+        w.figure(sensitivity.long_figure(long), "sensitivity-stage-2",
+                 "Stage 2: success (both readings) and final w per variant.")  # fmt: skip
+
+
 def _interval(point, lo, hi) -> str:
     return "-" if pd.isna(point) else f"{fmt(point)} [{fmt(lo)}, {fmt(hi)}]"
 
@@ -587,6 +618,7 @@ def _section(out_dir: Path, s: Section, reps: int, seed: int, many: bool):
     claim_table = _claims(w, s)
     _split(w, s)
     _ablation(w, s, reps, seed)
+    _sensitivity(w, s)
     _robustness(w, s)
     _extra(w, s)
     _watch(w, s)

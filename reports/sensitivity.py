@@ -34,7 +34,16 @@ import pandas as pd
 from protocols import store
 from reports import metrics
 
-__all__ = ["LONG", "WINDOW", "NoFinishedRuns", "early_table", "long_table", "main"]
+__all__ = [
+    "LONG",
+    "WINDOW",
+    "NoFinishedRuns",
+    "display",
+    "early_table",
+    "long_display",
+    "long_table",
+    "main",
+]
 
 #: the training episodes (0-based, inclusive) over which w and the score are averaged (stage 1)
 WINDOW = (15, 29)
@@ -163,23 +172,44 @@ def long_table(results_dir: Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def long_markdown(table: pd.DataFrame) -> str:
-    lines = [
-        f"| variant | runs | success (final {FINAL_WINDOW} >= {THRESHOLD:g}) [95% Wilson] | "
-        f"not an obvious failure (>= {OBVIOUS_BELOW:g}) [95% Wilson] | reached {THRESHOLD:g} "
-        f"(median episode) | late collapses | final w [95% CI] | FF-dominant early |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
+def long_display(table: pd.DataFrame) -> pd.DataFrame:
+    """Stage 2's table as the strings shown (the report's and :func:`long_markdown`'s)."""
+    rows = []
     for r in table.itertuples():
         at = "-" if math.isnan(r.reached_at_median) else f"{r.reached_at_median:.0f}"
-        lines.append(
-            f"| {r.method} | {r.runs} | {r.successes} ({r.successes / r.runs:.0%}) "
-            f"[{r.success_low:.0%}, {r.success_high:.0%}] | {r.not_obvious} "
-            f"({r.not_obvious / r.runs:.0%}) [{r.not_obvious_low:.0%}, {r.not_obvious_high:.0%}] "
-            f"| {r.reached} ({at}) | {r.collapsed} | {r.final_w:.2f} "
-            f"[{r.final_w_low:.2f}, {r.final_w_high:.2f}] | {r.ff_dominant_early} |"
-        )
+        rows.append([
+            r.method, str(r.runs),
+            f"{r.successes} ({r.successes / r.runs:.0%}) [{r.success_low:.0%}, "
+            f"{r.success_high:.0%}]",
+            f"{r.not_obvious} ({r.not_obvious / r.runs:.0%}) [{r.not_obvious_low:.0%}, "
+            f"{r.not_obvious_high:.0%}]",
+            f"{r.reached} ({at})", str(r.collapsed),
+            f"{r.final_w:.2f} [{r.final_w_low:.2f}, {r.final_w_high:.2f}]",
+            str(r.ff_dominant_early),
+        ])  # fmt: skip
+    columns = [
+        "variant", "runs", f"success (final {FINAL_WINDOW} >= {THRESHOLD:g}) [95% Wilson]",
+        f"not an obvious failure (>= {OBVIOUS_BELOW:g}) [95% Wilson]",
+        f"reached {THRESHOLD:g} (median episode)", "late collapses", "final w [95% CI]",
+        "FF-dominant early",
+    ]  # fmt: skip
+    return pd.DataFrame(rows, columns=columns)
+
+
+def _markdown(display: pd.DataFrame) -> str:
+    lines = ["| " + " | ".join(display.columns) + " |",
+             "| " + " | ".join(["---"] * display.shape[1]) + " |"]  # fmt: skip
+    lines += ["| " + " | ".join(row) + " |" for row in display.itertuples(index=False)]
     return "\n".join(lines)
+
+
+def long_markdown(table: pd.DataFrame) -> str:
+    return _markdown(long_display(table))
+
+
+def _err(point: np.ndarray, lo: pd.Series, hi: pd.Series) -> np.ndarray:
+    """matplotlib's xerr [2, n] from an interval's bounds."""
+    return np.stack([point - lo.to_numpy(float), hi.to_numpy(float) - point])
 
 
 def _panels(table: pd.DataFrame):
@@ -207,13 +237,13 @@ def long_figure(table: pd.DataFrame):
          "failure", 0.12),
     ):  # fmt: skip
         rate = table[col].to_numpy(float) / n
-        ax_r.errorbar(rate, y + dy, xerr=[rate - table[lo], table[hi] - rate], fmt="o",
+        ax_r.errorbar(rate, y + dy, xerr=_err(rate, table[lo], table[hi]), fmt="o",
                       color=color, capsize=4, label=label)  # fmt: skip
     ax_r.axvline(25 / 30, color="grey", ls=":", lw=1, label="paper: 25 of 30")
     ax_r.set_xlabel("share of runs, 95% Wilson interval")
     ax_r.legend(fontsize=8, loc="lower right")
     fw = table["final_w"].to_numpy(float)
-    ax_w.errorbar(fw, y, xerr=[fw - table["final_w_low"], table["final_w_high"] - fw], fmt="o",
+    ax_w.errorbar(fw, y, xerr=_err(fw, table["final_w_low"], table["final_w_high"]), fmt="o",
                   color="#ff7f0e", capsize=4)  # fmt: skip
     ax_w.axvspan(0.6, 0.8, color="grey", alpha=0.15, lw=0)
     ax_w.set_xlim(0, 1)
@@ -223,32 +253,34 @@ def long_figure(table: pd.DataFrame):
     return fig
 
 
-def markdown(table: pd.DataFrame) -> str:
+def display(table: pd.DataFrame) -> pd.DataFrame:
+    """Stage 1's table as the strings shown (the report's and :func:`markdown`'s)."""
     lo, hi = WINDOW
-    lines = [
-        f"| variant | runs | FF-dominant (mean w < 0.5, episodes {lo}-{hi}) [95% Wilson] | "
-        f"mean w [95% CI] | mean score, episodes {lo}-{hi} [95% CI] |",
-        "| --- | --- | --- | --- | --- |",
-    ]
-    for r in table.itertuples():
-        lines.append(
-            f"| {r.method} | {r.runs} | {r.ff_dominant} ({r.ff_dominant_fraction:.0%}) "
-            f"[{r.fraction_low:.0%}, {r.fraction_high:.0%}] | {r.mean_w:.2f} "
-            f"[{r.w_low:.2f}, {r.w_high:.2f}] | {r.mean_score:.1f} "
-            f"[{r.score_low:.1f}, {r.score_high:.1f}] |"
-        )
-    return "\n".join(lines)
+    rows = [[
+        r.method, str(r.runs),
+        f"{r.ff_dominant} ({r.ff_dominant_fraction:.0%}) [{r.fraction_low:.0%}, "
+        f"{r.fraction_high:.0%}]",
+        f"{r.mean_w:.2f} [{r.w_low:.2f}, {r.w_high:.2f}]",
+        f"{r.mean_score:.1f} [{r.score_low:.1f}, {r.score_high:.1f}]",
+    ] for r in table.itertuples()]  # fmt: skip
+    columns = ["variant", "runs", f"FF-dominant (mean w < 0.5, episodes {lo}-{hi}) [95% Wilson]",
+               "mean w [95% CI]", f"mean score, episodes {lo}-{hi} [95% CI]"]  # fmt: skip
+    return pd.DataFrame(rows, columns=columns)
+
+
+def markdown(table: pd.DataFrame) -> str:
+    return _markdown(display(table))
 
 
 def figure(table: pd.DataFrame):
     fig, ax_f, ax_s, y = _panels(table)
     frac = table["ff_dominant_fraction"].to_numpy(float)
-    ax_f.errorbar(frac, y, xerr=[frac - table["fraction_low"], table["fraction_high"] - frac],
+    ax_f.errorbar(frac, y, xerr=_err(frac, table["fraction_low"], table["fraction_high"]),
                   fmt="o", color="#ff7f0e", capsize=4)  # fmt: skip
     lo, hi = WINDOW
     ax_f.set_xlabel(f"FF-dominant runs (mean w < 0.5 over episodes {lo}-{hi}), 95% Wilson")
     score = table["mean_score"].to_numpy(float)
-    ax_s.errorbar(score, y, xerr=[score - table["score_low"], table["score_high"] - score],
+    ax_s.errorbar(score, y, xerr=_err(score, table["score_low"], table["score_high"]),
                   fmt="o", color="#333333", capsize=4)  # fmt: skip
     ax_s.set_xlabel(f"mean score over episodes {lo}-{hi}, 95% bootstrap CI")
     fig.suptitle("cart-pole sensitivity, stage 1: early FF dominance per variant", wrap=True)

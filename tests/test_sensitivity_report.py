@@ -90,3 +90,23 @@ def test_a_store_without_finished_runs_says_so(tmp_path, capsys):
         sensitivity.main([str(tmp_path), "--out", str(tmp_path / "report")])
     assert exit_.value.code == 1
     assert f"fffb status {tmp_path}" in capsys.readouterr().err
+
+
+def test_the_report_of_a_sensitivity_protocol_has_the_studys_tables(tmp_path):
+    import reports
+
+    rise = np.r_[np.zeros(40), np.full(EPISODES - 40, 1000.0)]
+    for seed in range(2):
+        _run(tmp_path, "fffb", seed, rise, np.full(EPISODES, 0.7))
+    plain = tmp_path / "plain"
+    reports.build(tmp_path, plain, reps=20)  # no protocol.json: not a sensitivity protocol
+    assert "Sensitivity study" not in (plain / "report.md").read_text()
+    store.write_json(tmp_path / "protocol.json", {"name": "s", "imports": ["protocols.sensitivity"],
+                                                  "protocol": {"methods": ["fffb"]}})  # fmt: skip
+    reports.build(tmp_path, tmp_path / "report", reps=20)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "### Sensitivity study" in text
+    assert "| fffb | 2 | 0 (0%) [0%, 66%] | 0.70 [0.70, 0.70] | 0.0 [0.0, 0.0] |" in text
+    assert "| fffb | 2 | 2 (100%) [34%, 100%] | 2 (100%) [34%, 100%] | 2 (50) | 0 |" in text
+    figures = {p.name for p in (tmp_path / "report" / "figures").iterdir()}
+    assert {"s-sensitivity-stage-1.png", "s-sensitivity-stage-2.png"} <= figures
