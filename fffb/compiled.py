@@ -41,7 +41,7 @@ from fffb import distributions as dist
 from fffb import invariant
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
-from fffb.method import _col, _Parts
+from fffb.method import BatchedParts, column
 
 __all__ = ["CompiledStep"]
 
@@ -89,10 +89,11 @@ def _mlp(x: torch.Tensor, layers) -> torch.Tensor:
     return x
 
 
-class _Heads(_Parts):
-    """:class:`fffb.method._Parts` over parameter views of the flat buffers, with the batch-1
-    linear layers as a broadcast multiply and a sum (no reservoirs: the program receives the ESN
-    features). ``target``: the t-soft target's flat row, which replaces the value head's views."""
+class _Heads(BatchedParts):
+    """:class:`fffb.method.BatchedParts` over parameter views of the flat buffers, with the
+    batch-1 linear layers as a broadcast multiply and a sum (no reservoirs: the program receives
+    the ESN features). ``target``: the t-soft target's flat row, which replaces the value head's
+    views."""
 
     def __init__(self, core, views: dict, target: torch.Tensor | None = None) -> None:
         views = dict(views)
@@ -163,7 +164,7 @@ def _update(core, st: dict, inp: dict) -> dict:
         coef = coefficient(delta, tau, cfg.cap)
         fb_all = parts.student_t("fb", torch.cat([s, s1], dim=1))
         ff_all = parts.student_t("ff", inp["ha_feat"])
-        fb, ff = _col(fb_all, 0), _col(ff_all, 0)
+        fb, ff = column(fb_all, 0), column(ff_all, 0)
         h_fb, h_ff = dist.entropy(fb), dist.entropy(ff)
         d = torch.linalg.vector_norm(fb.loc - ff.loc, dim=-1)
         w = dist.mixture_ratio(h_fb, h_ff, d, cfg.beta_T)
@@ -214,7 +215,7 @@ def _update(core, st: dict, inp: dict) -> dict:
         dist.student_t(*(out.pop(f"{name}_all_{key}") for key in ("df", "loc", "scale")))
         for name in ("fb", "ff")
     )
-    fb, ff = _col(fb_all, 0), _col(ff_all, 0)
+    fb, ff = column(fb_all, 0), column(ff_all, 0)
     v, coef, delta = out["value"], out["coef"], out["delta"]
 
     # the traces' divergence (fffb.traces): how far the last update moved the outputs at s

@@ -40,7 +40,7 @@ from fffb.networks import (
 from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
-__all__ = ["BatchedFFFB", "FFFBAgent"]
+__all__ = ["BatchedFFFB", "BatchedParts", "FFFBAgent", "column"]
 
 
 def _backward(loss: torch.Tensor, retain_graph: bool = False) -> None:
@@ -104,7 +104,7 @@ def _seed_generators(seed: int) -> tuple[torch.Generator, torch.Generator, np.ra
     return init_gen, gen, sample_seq
 
 
-class _Parts:
+class BatchedParts:
     """Batched forward passes of the parts of Fig. 4 over parameter views [N, ...], named as in
     :class:`FFFBNetworks` (``views``: parameters, ``buffers``: reservoirs; empty for parts
     that only compute the heads)."""
@@ -311,9 +311,9 @@ class BatchedFFFB:
             self.params[name] = leaf
         value_names = self.param_names[: self.n_value_tensors]
         target = _views(self.flat_target, value_names, self.param_shapes[: self.n_value_tensors])
-        self.parts = _Parts(self._template, self.params, self.esn_buffers, self.cfg)
-        self.target_parts = _Parts(self._template, {**self.params, **target}, self.esn_buffers,
-                                   self.cfg)  # fmt: skip
+        self.parts = BatchedParts(self._template, self.params, self.esn_buffers, self.cfg)
+        self.target_parts = BatchedParts(self._template, {**self.params, **target},
+                                         self.esn_buffers, self.cfg)  # fmt: skip
 
     def _restride(self, name: str, stacked: torch.Tensor) -> torch.Tensor:
         """Give each seed's slice of a stacked reservoir the single-seed buffer's strides (they
@@ -526,7 +526,7 @@ class BatchedFFFB:
         ha_feat = parts.features(torch.cat([last["ha"], self.ha], dim=1))
         fb_all = parts.student_t("fb", torch.cat([s, s1], dim=1))
         ff_all = parts.student_t("ff", ha_feat)
-        fb, ff = _col(fb_all, 0), _col(ff_all, 0)
+        fb, ff = column(fb_all, 0), column(ff_all, 0)
         w, d, h_fb, h_ff = self._ratio(fb, ff)  # eq. 28, each [N, 1]
         w_used = w if cfg.grad_through_w else w.detach()
 
@@ -884,7 +884,7 @@ def _norm(tensors, n: int) -> torch.Tensor:
     return total.sqrt()
 
 
-def _col(d, i: int):
+def column(d, i: int):
     """Column i of a [N, B, ...] Student-t, as [N, 1, ...]."""
     return dist.student_t(d.df[:, i : i + 1], d.loc[:, i : i + 1], d.scale[:, i : i + 1])
 
