@@ -12,7 +12,8 @@ replay logs at every step (``fffb.method.METRICS``, ``DIAGNOSTICS``, ``SAMPLED``
   (``g_pg_fb`` / |c|): how sharp pi_FB is;
 - ``pg_fb``, ``reg_fb``, ``eta_fb``: the mean norm, on FB's parameters, of the policy gradient
   through c (|c| |grad ln pi|), the regularizer's and the eta path's gradients (each times
-  c + tau);
+  c + tau); ``step_fb``: of the policy-gradient step the update applied (|c| |e2| with traces,
+  the policy gradient itself without);
 - ``obs_<i>_min`` / ``obs_<i>_max`` for each observation index asked for (``--obs``).
 
     python -m reports.steps STEPS.parquet [--episodes 160-166] [--bins 100 --episodes 162]
@@ -46,6 +47,7 @@ COLUMNS = {
     "scale_fb": "FB scale",
     "grad_ln_pi_fb": "median \\|grad ln pi\\| on FB",
     "pg_fb": "policy gradient \\|c\\| \\|grad ln pi\\|",
+    "step_fb": "applied (traced) policy-gradient step",
     "reg_fb": "regularizer (c + tau) \\|grad\\|",
     "eta_fb": "eta path (c + tau) \\|grad\\|",
 }
@@ -65,8 +67,8 @@ def table(
     obs: tuple[int, ...] = (),
 ) -> pd.DataFrame:
     """One row per episode (or per ``bins`` steps of an episode) of a replay's per-step log."""
-    missing = {"episode", "step", "coef", "H_fb", "scale_fb", "g_pg_fb", "g_reg_fb",
-               "g_eta_fb"} - set(steps.columns)  # fmt: skip
+    missing = {"episode", "step", "coef", "H_fb", "scale_fb", "g_pg_fb", "g_step_fb",
+               "g_reg_fb", "g_eta_fb"} - set(steps.columns)  # fmt: skip
     if missing:
         raise ValueError(
             f"not a replay's per-step log (python -m protocols.replay): no {sorted(missing)}"
@@ -96,6 +98,7 @@ def table(
             if nonzero.any()
             else np.nan,
             "pg_fb": float(g["g_pg_fb"].mean()),
+            "step_fb": float(g["g_step_fb"].mean()),
             "reg_fb": float(g["g_reg_fb"].mean()),
             "eta_fb": float(g["g_eta_fb"].mean()),
         }
@@ -133,6 +136,7 @@ def markdown(tab: pd.DataFrame) -> str:
             _g(r["scale_fb"], 3),
             "-" if np.isnan(r["grad_ln_pi_fb"]) else f"{r['grad_ln_pi_fb']:.0f}",
             _g(r["pg_fb"], 2),
+            _g(r["step_fb"], 2),
             _g(r["reg_fb"], 4),
             _g(r["eta_fb"], 4),
         ]

@@ -19,6 +19,7 @@ def _log() -> pd.DataFrame:
         "H_fb": [-2.0, -1.5, -1.0, -0.5, 0.25, 0.5],
         "scale_fb": [0.1, 0.1, 0.2, 0.2, 1.0, 2.0],
         "g_pg_fb": [1.0, 4.0, 0.0, 3.0, 5.0, 10.0],
+        "g_step_fb": [2.0, 2.0, 2.0, 6.0, 1.0, 1.0],
         "g_reg_fb": [0.1, 0.1, 0.1, 0.1, 0.2, 0.4],
         "g_eta_fb": [0.0, 0.0, 0.0, 0.4, 0.0, 0.0],
         "obs_0": [0.0, 0.5, -0.25, 1.0, 0.0, 0.1],
@@ -35,11 +36,13 @@ def test_one_row_per_episode():
     assert r["scale_fb"] == pytest.approx(0.15)
     # |grad ln pi| = g_pg_fb / |c| over the steps with c != 0: 100, 200, 100
     assert r["grad_ln_pi_fb"] == pytest.approx(100.0)
-    assert (r["pg_fb"], r["reg_fb"], r["eta_fb"]) == pytest.approx((2.0, 0.1, 0.1))
+    assert (r["pg_fb"], r["step_fb"], r["reg_fb"], r["eta_fb"]) == pytest.approx(
+        (2.0, 3.0, 0.1, 0.1)
+    )
     assert (r["obs_0_min"], r["obs_0_max"]) == (-0.25, 1.0)
     assert tab.loc[4, "grad_ln_pi_fb"] == pytest.approx(15.0)  # median of 10 and 20
     text = steps_mod.markdown(tab.reset_index())
-    row = "| 3 | 4 | +0.0100 | 0.50 | 0.0150 | -2.00 / -0.50 | 0.150 | 100 | 2.00 | 0.1000 "
+    row = "| 3 | 4 | +0.0100 | 0.50 | 0.0150 | -2.00 / -0.50 | 0.150 | 100 | 2.00 | 3.00 | 0.1000 "
     assert row in text
     assert text.splitlines()[0].endswith("| obs_0 min / max |")
 
