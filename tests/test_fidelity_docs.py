@@ -64,6 +64,11 @@ STEP_TABLES = {
     ),
     "late-collapse-traces-off-seed6": ("sensitivity-cartpole-fffb-traces-off-seed6-ep165-168",
                                        {"obs": (0,)}),
+    "late-collapse-traces-off-seed8": ("sensitivity-cartpole-fffb-traces-off-seed8-ep164-167",
+                                       {"obs": (0,)}),
+    "late-collapse-traces-off-seed9": ("sensitivity-cartpole-fffb-traces-off-seed9-ep212-215",
+                                       {"obs": (0,)}),
+    "late-collapse-fffb-seed4": ("sensitivity-cartpole-fffb-seed4-ep239-243", {"obs": (0,)}),
 }  # fmt: skip
 
 
