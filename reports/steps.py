@@ -20,7 +20,8 @@ replay logs at every step (``fffb.method.METRICS``, ``DIAGNOSTICS``, ``SAMPLED``
         [--obs 0] [--figure OUT.png]
 
 prints the table as Markdown; ``--figure`` draws the per-step traces (pi_FB's scale, |c|, the
-three gradient norms and the observations asked for), one panel each, episodes side by side.
+three gradient norms and the observations asked for), one panel each, the episodes laid end to
+end.
 """
 
 from __future__ import annotations
