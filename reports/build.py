@@ -243,12 +243,10 @@ def _ablation(w: _Writer, s: Section, reps: int, seed: int) -> None:
 def _sensitivity(w: _Writer, s: Section) -> None:
     """The sensitivity study's tables and figures (``reports.sensitivity``), for a protocol that
     imports its variants (``protocols.sensitivity``)."""
-    if "protocols.sensitivity" not in (s.protocol or {}).get("imports", ()):
+    if "protocols.sensitivity" not in (s.protocol or {}).get("imports", ()) or s.done.empty:
         return
     from reports import sensitivity
 
-    if s.done.empty:
-        return
     w.add(
         Heading("Sensitivity study", 3),
         Text(
@@ -260,11 +258,10 @@ def _sensitivity(w: _Writer, s: Section) -> None:
             "the threshold), final w."
         ),
     )
-    early = sensitivity.early_table(s.path)
+    early, long = sensitivity.tables(s.path)
     w.table(early, "sensitivity-stage-1", display=sensitivity.display(early))
     w.figure(sensitivity.figure(early), "sensitivity-stage-1",
              "Stage 1: FF-dominant share and mean score per variant.")  # fmt: skip
-    long = sensitivity.long_table(s.path)
     if len(long):
         w.table(long, "sensitivity-stage-2", display=sensitivity.long_display(long))
         w.figure(sensitivity.long_figure(long), "sensitivity-stage-2",

@@ -43,6 +43,7 @@ __all__ = [
     "long_display",
     "long_table",
     "main",
+    "tables",
 ]
 
 #: the training episodes (0-based, inclusive) over which w and the score are averaged (stage 1)
@@ -87,9 +88,18 @@ def _early_w(episodes: pd.DataFrame) -> pd.DataFrame:
     return window.groupby("run_id")[["w", "score"]].mean()
 
 
+def tables(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Stage 1's and stage 2's tables from one read of the store."""
+    loaded = _done(results_dir)
+    return _early_table(*loaded), _long_table(*loaded)
+
+
 def early_table(results_dir: Path) -> pd.DataFrame:
     """One row per method of the store's done runs (in the protocol's method order)."""
-    done, episodes, order = _done(results_dir)
+    return _early_table(*_done(results_dir))
+
+
+def _early_table(done: pd.DataFrame, episodes: pd.DataFrame, order: list[str]) -> pd.DataFrame:
     per_run = _early_w(episodes).join(done.set_index("run_id")[["method"]])
     rows = []
     for method in order:
@@ -132,7 +142,10 @@ def run_outcome(scores: np.ndarray) -> dict[str, float]:
 
 def long_table(results_dir: Path) -> pd.DataFrame:
     """Stage 2: one row per method of the store's done runs (in the protocol's method order)."""
-    done, episodes, order = _done(results_dir)
+    return _long_table(*_done(results_dir))
+
+
+def _long_table(done: pd.DataFrame, episodes: pd.DataFrame, order: list[str]) -> pd.DataFrame:
     early = _early_w(episodes)
     per_run = []
     for rid, g in episodes.sort_values("episode").groupby("run_id", sort=False):
@@ -298,14 +311,13 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
     try:
-        table = early_table(root)
+        table, long = tables(root)
     except NoFinishedRuns as exc:
         parser.exit(1, f"{exc}\n")
     table.to_csv(out / "sensitivity.csv", index=False)
     figure(table).savefig(out / "sensitivity.png", dpi=100, metadata={"Software": None})
     print(markdown(table))
     print(f"wrote {out / 'sensitivity.csv'} and {out / 'sensitivity.png'}")
-    long = long_table(root)
     if len(long):
         long.to_csv(out / "sensitivity-long.csv", index=False)
         long_figure(long).savefig(out / "sensitivity-long.png", dpi=100,
