@@ -258,7 +258,9 @@ def _sensitivity(w: _Writer, s: Section) -> None:
             "the threshold), final w."
         ),
     )
-    early, long = sensitivity.tables(s.path)
+    done = s.done
+    episodes = s.episodes[s.episodes["run_id"].isin(done["run_id"])]
+    early, long = sensitivity.tables_of(done, episodes, sensitivity.method_order(done, s.protocol))
     w.table(early, "sensitivity-stage-1", display=sensitivity.display(early))
     w.figure(sensitivity.figure(early), "sensitivity-stage-1",
              "Stage 1: FF-dominant share and mean score per variant.")  # fmt: skip

@@ -43,7 +43,9 @@ __all__ = [
     "long_display",
     "long_table",
     "main",
+    "method_order",
     "tables",
+    "tables_of",
 ]
 
 #: the training episodes (0-based, inclusive) over which w and the score are averaged (stage 1)
@@ -74,12 +76,17 @@ def _done(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
         )
     done = res.runs[res.runs["status"] == "done"]
     episodes = res.episodes[res.episodes["run_id"].isin(done["run_id"])]
-    order = list(dict.fromkeys(done["method"]))
     stored = Path(results_dir) / store.PROTOCOL
-    if stored.exists():  # the protocol's order of its methods
-        listed = json.loads(stored.read_text()).get("protocol", {}).get("methods", [])
-        order = [m for m in listed if m in order] + [m for m in order if m not in listed]
-    return done, episodes, order
+    protocol = json.loads(stored.read_text()) if stored.exists() else None
+    return done, episodes, method_order(done, protocol)
+
+
+def method_order(done: pd.DataFrame, protocol: dict | None) -> list[str]:
+    """The methods of ``done`` in the order the protocol (``protocol.json``) lists them, then any
+    it does not list in the order they first appear."""
+    order = list(dict.fromkeys(done["method"]))
+    listed = (protocol or {}).get("protocol", {}).get("methods", [])
+    return [m for m in listed if m in order] + [m for m in order if m not in listed]
 
 
 def _early_w(episodes: pd.DataFrame) -> pd.DataFrame:
@@ -90,8 +97,15 @@ def _early_w(episodes: pd.DataFrame) -> pd.DataFrame:
 
 def tables(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Stage 1's and stage 2's tables from one read of the store."""
-    loaded = _done(results_dir)
-    return _early_table(*loaded), _long_table(*loaded)
+    return tables_of(*_done(results_dir))
+
+
+def tables_of(
+    done: pd.DataFrame, episodes: pd.DataFrame, order: list[str]
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Both stages' tables from frames already loaded: ``done`` (one row per done run, with
+    ``run_id`` and ``method``), their training ``episodes`` and the methods' ``order``."""
+    return _early_table(done, episodes, order), _long_table(done, episodes, order)
 
 
 def early_table(results_dir: Path) -> pd.DataFrame:

@@ -110,3 +110,11 @@ def test_the_report_of_a_sensitivity_protocol_has_the_studys_tables(tmp_path):
     assert "| fffb | 2 | 2 (100%) [34%, 100%] | 2 (100%) [34%, 100%] | 2 (50) | 0 |" in text
     figures = {p.name for p in (tmp_path / "report" / "figures").iterdir()}
     assert {"s-sensitivity-stage-1.png", "s-sensitivity-stage-2.png"} <= figures
+
+
+def test_methods_come_in_the_protocols_order_then_the_rest():
+    done = pd.DataFrame({"method": ["a", "c", "b", "a"]})
+    assert sensitivity.method_order(done, {"protocol": {"methods": ["b", "x", "a"]}}) == [
+        "b", "a", "c"
+    ]  # fmt: skip
+    assert sensitivity.method_order(done, None) == ["a", "c", "b"]
