@@ -20,6 +20,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,16 @@ from protocols import methods, store
 from protocols import run as run_mod
 from protocols.run import RunSpec
 
-__all__ = ["ReplayMismatch", "episode_range", "main", "replay"]
+__all__ = [
+    "ReplayMismatch",
+    "Session",
+    "advance",
+    "episode_range",
+    "main",
+    "play",
+    "replay",
+    "start",
+]
 
 
 class ReplayMismatch(RuntimeError):
@@ -48,19 +58,22 @@ def _stored_rows(run_dir: Path) -> pd.DataFrame:
     raise FileNotFoundError(f"{run_dir}: neither {store.EPISODES} nor {store.CHECKPOINT}")
 
 
-def replay(
-    run_dir: Path,
-    log: range,
-    *,
-    checkpoint: Path | None = None,
-    until: int | None = None,
-    progress: Callable[[str], None] | None = None,
-) -> pd.DataFrame:
-    """Replay the run of ``run_dir`` up to episode ``until`` (default: the end of ``log``) and
-    return the per-step rows of the episodes in ``log``; raise :class:`ReplayMismatch` at the
-    first episode whose steps or score differ from the stored one. ``progress``, if given, is
-    called with one line per replayed episode."""
-    import fffb.method
+@dataclass
+class Session:
+    """A stored run set up to be replayed: its spec, an env, the learner (a group of one seed),
+    the stored episode rows (indexed by episode) and the episode the learner is at."""
+
+    spec: RunSpec
+    env: Any
+    core: Any
+    stored: pd.DataFrame
+    episode: int
+
+
+def start(run_dir: Path, checkpoint: Path | None = None) -> Session:
+    """Set up the run of ``run_dir`` for replaying: from episode 0, or from ``checkpoint``
+    (the run's own, or an archived copy). Raises ``ValueError`` for a run that cannot be
+    replayed here (not seed-batched, or computed differently from this machine)."""
     from protocols.spec import import_plugins
 
     run_dir = Path(run_dir)
@@ -78,9 +91,6 @@ def replay(
             f"{resolved.computation}: the replay would not be the run"
         )
     stored = _stored_rows(run_dir).set_index("episode")
-    until = (log.stop if until is None else until) if len(log) else until
-    if until is None or until > spec.episodes:
-        raise ValueError(f"replay until episode {until}: the run has {spec.episodes}")
     torch.set_num_threads(1)
     env = run_mod.make_env(spec)
     core = methods.make_batched(spec.method, env.observation_space, env.action_space,
@@ -90,49 +100,109 @@ def replay(
         saved = run_mod.load_checkpoint(Path(checkpoint))
         core.load_seed_state(0, saved.agent)
         episode = saved.episode
-    if len(log) and log.start < episode:
-        raise ValueError(f"--log starts at episode {log.start}, the checkpoint at {episode}")
+    return Session(spec, env, core, stored, episode)
+
+
+def play(
+    session: Session,
+    start_of: int,
+    *,
+    learn: bool = True,
+    log: bool = False,
+    measure: bool | None = None,
+) -> tuple[int, float, list[dict[str, Any]], bool]:
+    """One episode from the start state of episode ``start_of`` (its reset seed), the learner
+    learning online as in training (``learn``) or only acting; returns its steps, score, with
+    ``log`` one row per step (metrics, observation, action), and whether it ended by
+    termination (not the time limit). ``measure`` (default: ``log``): the gradient norms at
+    every step rather than every ``DIAGNOSE_EVERY``-th. Leaves ``session.episode`` alone."""
+    import fffb.method
+
+    core, env = session.core, session.env
     every = fffb.method.DIAGNOSE_EVERY
+    fffb.method.DIAGNOSE_EVERY = 1 if (log if measure is None else measure) else every
     out: list[dict[str, Any]] = []
     try:
-        while episode < until:
-            logging = episode in log
-            fffb.method.DIAGNOSE_EVERY = 1 if logging else every
-            core.reset(0)
-            obs, _ = env.reset(seed=run_mod.episode_seed(spec.seed, episode))
-            score, steps, done = 0.0, 0, False
-            while not done:
-                action = core.act(obs[None])
-                nxt, reward, term, trunc, _ = env.step(action[0])
+        core.reset(0)
+        obs, _ = env.reset(seed=run_mod.episode_seed(session.spec.seed, start_of))
+        score, steps, done, term = 0.0, 0, False, False
+        while not done:
+            action = core.act(obs[None])
+            nxt, reward, term, trunc, _ = env.step(action[0])
+            if learn:
                 metrics = core.observe(obs[None], action, np.array([float(reward)]), nxt[None],
                                        np.array([term]), np.array([trunc]))  # fmt: skip
-                if logging:
-                    row = {"episode": episode, "step": steps, "reward": float(reward)}
+            if log:
+                row = {"episode": start_of, "step": steps, "reward": float(reward)}
+                if learn:
                     row.update({k: float(v[0]) for k, v in metrics.items()})
-                    row.update({f"obs_{j}": float(x) for j, x in enumerate(obs)})
-                    row.update({f"action_{j}": float(x) for j, x in enumerate(action[0])})
-                    out.append(row)
-                score += float(reward)
-                steps += 1
-                obs, done = nxt, bool(term or trunc)
-            if episode in stored.index:
-                want = stored.loc[episode]
-                if int(want["steps"]) != steps or float(want["score"]) != score:
-                    raise ReplayMismatch(
-                        f"episode {episode}: replayed {steps} steps, score {score}; stored "
-                        f"{int(want['steps'])} steps, score {float(want['score'])}"
-                    )
-            if progress is not None:
-                check = "as stored" if episode in stored.index else "not stored"
-                progress(
-                    f"episode {episode}/{until - 1}: {steps} steps, score {score:g} ({check})"
-                    + (", logged" if logging else "")
-                )
-            episode += 1
+                row.update({f"obs_{j}": float(x) for j, x in enumerate(obs)})
+                row.update({f"action_{j}": float(x) for j, x in enumerate(action[0])})
+                out.append(row)
+            score += float(reward)
+            steps += 1
+            obs, done = nxt, bool(term or trunc)
     finally:
         fffb.method.DIAGNOSE_EVERY = every
-        env.close()
-    return pd.DataFrame(out)
+    return steps, score, out, bool(term)
+
+
+def advance(
+    session: Session,
+    until: int,
+    log: range = range(0),
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Train the session's learner on its episodes up to ``until`` as the run did, checking
+    each against the stored row (:class:`ReplayMismatch` at the first that differs); returns
+    the per-step rows of the episodes in ``log``."""
+    if until > session.spec.episodes:
+        raise ValueError(f"replay until episode {until}: the run has {session.spec.episodes}")
+    if len(log) and log.start < session.episode:
+        raise ValueError(f"--log starts at episode {log.start}, the checkpoint at "
+                         f"{session.episode}")  # fmt: skip
+    out: list[dict[str, Any]] = []
+    while session.episode < until:
+        episode = session.episode
+        steps, score, rows, _ = play(session, episode, log=episode in log)
+        out.extend(rows)
+        if episode in session.stored.index:
+            want = session.stored.loc[episode]
+            if int(want["steps"]) != steps or float(want["score"]) != score:
+                raise ReplayMismatch(
+                    f"episode {episode}: replayed {steps} steps, score {score}; stored "
+                    f"{int(want['steps'])} steps, score {float(want['score'])}"
+                )
+        if progress is not None:
+            check = "as stored" if episode in session.stored.index else "not stored"
+            progress(
+                f"episode {episode}/{until - 1}: {steps} steps, score {score:g} ({check})"
+                + (", logged" if episode in log else "")
+            )
+        session.episode += 1
+    return out
+
+
+def replay(
+    run_dir: Path,
+    log: range,
+    *,
+    checkpoint: Path | None = None,
+    until: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> pd.DataFrame:
+    """Replay the run of ``run_dir`` up to episode ``until`` (default: the end of ``log``) and
+    return the per-step rows of the episodes in ``log``; raise :class:`ReplayMismatch` at the
+    first episode whose steps or score differ from the stored one. ``progress``, if given, is
+    called with one line per replayed episode."""
+    until = (log.stop if until is None else until) if len(log) else until
+    if until is None:
+        raise ValueError("replay needs an episode to replay until (a --log range or until)")
+    session = start(run_dir, checkpoint)
+    try:
+        return pd.DataFrame(advance(session, until, log, progress))
+    finally:
+        session.env.close()
 
 
 def episode_range(option: str) -> Callable[[str], range]:

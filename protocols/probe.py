@@ -1,0 +1,162 @@
+"""What starts a collapse: the learner as it was at the start of one episode, run again from
+that episode's start state and from the start states of the episodes before it, frozen (acting
+only) and learning online, each with several action-noise streams.
+
+``python -m protocols.probe RUN_DIR --episode E --checkpoint C --out probe.parquet`` replays the
+run (``protocols.replay``: every episode checked against the store) from checkpoint ``C`` to the
+start of episode ``E`` and keeps the learner's state there. From that one state it then plays
+episodes (each from the same state again):
+
+- ``own``: from episode E's start state (its reset seed), ``--streams`` times, each with its
+  own action-noise stream, frozen and learning;
+- ``earlier``: from the start states of the ``--before`` episodes before E, one stream each
+  (the same streams), frozen and learning;
+- ``stored``: once from E's start state with the run's own generator, learning: this is the
+  stored episode E, and its steps and score are checked against the store.
+
+A *fall* is an episode that ends before the time limit (``terminated``). Each row is one
+episode: ``condition`` (frozen / learning), ``start`` (the episode whose start state it played),
+``starts`` (own / earlier / stored), ``stream``, ``steps``, ``score``, ``fell``, and the range of
+the first observation coordinate (the cart's position on cart-pole), ``obs0_min`` and
+``obs0_max``. The printed table counts the falls per condition and start.
+
+How to read it (the readings were written down in docs/fidelity.md before any probe ran): falls
+from E's own start that are much more common than from the earlier starts point at the start
+state; falls when learning but not when frozen point at what the learner learns within the
+episode; falls from every start, frozen, point at a policy already fragile when E began.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from protocols import replay as replay_mod
+
+__all__ = ["main", "probe", "summary"]
+
+
+def _stream_seed(seed: int, stream: int) -> int:
+    """The action-noise generator's seed of ``stream`` for the run's ``seed`` (its own
+    SeedSequence branch: no stream repeats the run's or another stream's draws)."""
+    seq = np.random.SeedSequence(int(seed), spawn_key=(7, int(stream)))
+    return int(seq.generate_state(1, np.uint64)[0])
+
+
+def probe(
+    run_dir: Path,
+    episode: int,
+    *,
+    checkpoint: Path | None = None,
+    before: int = 10,
+    streams: int = 10,
+    progress: Callable[[str], None] | None = None,
+) -> pd.DataFrame:
+    """The probe of the module docstring: one row per played episode."""
+    if streams < 1 or before < 0:
+        raise ValueError(f"streams must be >= 1 and before >= 0, got {streams} and {before}")
+    session = replay_mod.start(run_dir, checkpoint)
+    if not session.episode <= episode < session.spec.episodes:
+        raise ValueError(
+            f"episode {episode}: the replay starts at episode {session.episode} and the run has "
+            f"{session.spec.episodes}"
+        )
+    if episode - before < 0:
+        raise ValueError(f"--before {before}: episode {episode} has only {episode} before it")
+    rows: list[dict] = []
+    try:
+        replay_mod.advance(session, episode, progress=progress)
+        core = session.core
+        state = core.seed_state(0)
+
+        def run(start_of: int, learn: bool, stream: int | None, starts: str) -> None:
+            core.load_seed_state(0, state)
+            if stream is not None:
+                core.gens[0].manual_seed(_stream_seed(session.spec.seed, stream))
+            steps, score, log, fell = replay_mod.play(
+                session, start_of, learn=learn, log=True, measure=False
+            )
+            x = np.array([r["obs_0"] for r in log])
+            x_lo, x_hi = float(x.min()), float(x.max())
+            rows.append({"condition": "learning" if learn else "frozen", "start": start_of,
+                         "starts": starts, "stream": -1 if stream is None else stream,
+                         "steps": steps, "score": score, "fell": fell, "obs0_min": x_lo,
+                         "obs0_max": x_hi})  # fmt: skip
+            if progress is not None:
+                progress(f"{rows[-1]['condition']} from episode {start_of}'s start "
+                         f"(stream {rows[-1]['stream']}): {steps} steps")  # fmt: skip
+
+        run(episode, True, None, "stored")
+        if episode in session.stored.index:
+            want = session.stored.loc[episode]
+            got = rows[-1]
+            if int(want["steps"]) != got["steps"] or float(want["score"]) != got["score"]:
+                raise replay_mod.ReplayMismatch(
+                    f"episode {episode}: replayed {got['steps']} steps, score {got['score']}; "
+                    f"stored {int(want['steps'])} steps, score {float(want['score'])}"
+                )
+        for learn in (False, True):
+            for k in range(streams):
+                run(episode, learn, k, "own")
+            for k, start_of in enumerate(range(episode - before, episode)):
+                run(start_of, learn, k % streams, "earlier")
+    finally:
+        session.env.close()
+    return pd.DataFrame(rows)
+
+
+def summary(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per condition and start (own / earlier / stored): episodes, falls, median steps."""
+    g = rows.groupby(["condition", "starts"], sort=False)
+    return pd.DataFrame({"episodes": g.size(), "falls": g["fell"].sum().astype(int),
+                         "median steps": g["steps"].median()}).reset_index()  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m protocols.probe",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("run_dir", type=Path, help="a stored run's directory")
+    parser.add_argument("--episode", type=int, required=True, help="the episode E to probe")
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="start the replay from this checkpoint (default: episode 0)",
+    )
+    parser.add_argument(
+        "--before",
+        type=int,
+        default=10,
+        help="earlier start states: the episodes E-B..E-1 (default 10)",
+    )
+    parser.add_argument(
+        "--streams",
+        type=int,
+        default=10,
+        help="action-noise streams from E's own start (default 10)",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="one row per episode (.parquet)")
+    args = parser.parse_args(argv)  # fmt: skip
+    try:
+        rows = probe(args.run_dir, args.episode, checkpoint=args.checkpoint, before=args.before,
+                     streams=args.streams,
+                     progress=lambda line: print(line, file=sys.stderr, flush=True))  # fmt: skip
+    except ValueError as err:
+        parser.error(str(err))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    rows.to_parquet(args.out)
+    print(summary(rows).to_string(index=False))
+    print(f"{len(rows)} episodes in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
