@@ -1,0 +1,71 @@
+"""protocols.probe: from a replayed run's state at the start of an episode, episodes played
+again from its own and earlier start states, frozen and learning; the run's own draws
+reproduce the stored episode, and a store that differs stops the probe."""
+
+from __future__ import annotations
+
+import shutil
+
+import pandas as pd
+import pytest
+
+from protocols import probe as probe_mod
+from protocols import replay as replay_mod
+from protocols.batched import train_group
+from protocols.run import RunSpec
+
+LIMIT = 30
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    root = tmp_path_factory.mktemp("store")
+    spec = RunSpec(task="cartpole-bullet", method="fffb", seed=3, episodes=3,
+                   max_episode_steps=LIMIT, checkpoint_every=2)  # fmt: skip
+    train_group([spec], [root / spec.run_id])
+    return root / spec.run_id
+
+
+def test_the_probe_plays_each_cell_from_one_state(stored):
+    rows = probe_mod.probe(stored, 2, before=2, streams=2)
+    episodes = pd.read_parquet(stored / "episodes.parquet").set_index("episode")
+    assert len(rows) == 1 + 2 * (2 + 2)
+    first = rows.iloc[0]
+    assert (first["starts"], first["condition"], first["stream"]) == ("stored", "learning", -1)
+    assert first["steps"] == episodes.loc[2, "steps"] and first["score"] == episodes.loc[2, "score"]
+    for condition in ("frozen", "learning"):
+        part = rows[rows["condition"] == condition]
+        own, earlier = part[part["starts"] == "own"], part[part["starts"] == "earlier"]
+        assert own["start"].tolist() == [2, 2] and own["stream"].tolist() == [0, 1]
+        assert earlier["start"].tolist() == [0, 1] and earlier["stream"].tolist() == [0, 1]
+    assert (rows["fell"] == (rows["steps"] < LIMIT)).all()
+    assert (rows["obs0_min"] <= rows["obs0_max"]).all()
+    own = rows[rows["starts"] == "own"]
+    assert own["obs0_max"].nunique() > 1  # the streams draw differently
+    # every episode starts from the same state: the probe repeats exactly
+    pd.testing.assert_frame_equal(rows, probe_mod.probe(stored, 2, before=2, streams=2))
+    table = probe_mod.summary(rows)
+    assert table["episodes"].sum() == len(rows)
+    assert set(table["starts"]) == {"stored", "own", "earlier"}
+
+
+def test_a_store_that_differs_from_the_probes_own_draws_stops_it(stored, tmp_path):
+    run = tmp_path / stored.name
+    shutil.copytree(stored, run)
+    episodes = pd.read_parquet(run / "episodes.parquet")
+    episodes.loc[episodes["episode"] == 2, "score"] += 1.0
+    episodes.to_parquet(run / "episodes.parquet")
+    with pytest.raises(replay_mod.ReplayMismatch, match="episode 2"):
+        probe_mod.probe(run, 2, before=1, streams=1)
+
+
+def test_bad_input_says_what_is_valid(stored, capsys):
+    with pytest.raises(ValueError, match="the run has 3"):
+        probe_mod.probe(stored, 3)
+    with pytest.raises(ValueError, match="only 1 before it"):
+        probe_mod.probe(stored, 1, before=2)
+    with pytest.raises(ValueError, match="streams must be >= 1"):
+        probe_mod.probe(stored, 2, streams=0)
+    with pytest.raises(SystemExit):
+        probe_mod.main([str(stored), "--episode", "9", "--out", "o.parquet"])
+    assert "the run has 3" in capsys.readouterr().err
