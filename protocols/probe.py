@@ -38,7 +38,7 @@ import pandas as pd
 
 from protocols import replay as replay_mod
 
-__all__ = ["main", "probe", "summary"]
+__all__ = ["READINGS", "main", "markdown", "probe", "reading", "summary", "table"]
 
 
 def _stream_seed(seed: int, stream: int) -> int:
@@ -117,6 +117,56 @@ def summary(rows: pd.DataFrame) -> pd.DataFrame:
                          "median steps": g["steps"].median()}).reset_index()  # fmt: skip
 
 
+#: the pre-declared readings (docs/fidelity.md): name -> the condition on the fall shares of
+#: frozen-own, frozen-earlier and learning-own episodes
+READINGS = {
+    "the start state": lambda fo, fe, lo: fo >= 0.7 and fe <= 0.3,
+    "learning within the episode": lambda fo, fe, lo: fo <= 0.3 and lo >= 0.7,
+    "already fragile": lambda fo, fe, lo: fe >= 0.7,
+}
+
+
+def _share(rows: pd.DataFrame, condition: str, starts: str) -> tuple[int, int]:
+    cell = rows[(rows["condition"] == condition) & (rows["starts"] == starts)]
+    return int(cell["fell"].sum()), len(cell)
+
+
+def reading(rows: pd.DataFrame) -> str:
+    """The pre-declared reading(s) of one probe (:data:`READINGS`), or "undecided"."""
+    shares = [k / n if n else float("nan") for k, n in (
+        _share(rows, "frozen", "own"), _share(rows, "frozen", "earlier"),
+        _share(rows, "learning", "own"))]  # fmt: skip
+    hits = [name for name, rule in READINGS.items() if rule(*shares)]
+    return "; ".join(hits) if hits else "undecided"
+
+
+def table(probes: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """One row per probe (label -> its rows): the stored episode's steps, the falls of each
+    cell as "k of n", and the reading."""
+    out = []
+    for label, rows in probes.items():
+        stored = rows[rows["starts"] == "stored"]
+        row = {"collapse": label, "E": int(stored["start"].iloc[0]),
+               "stored episode E (steps)": int(stored["steps"].iloc[0])}  # fmt: skip
+        for condition in ("frozen", "learning"):
+            for starts in ("own", "earlier"):
+                k, n = _share(rows, condition, starts)
+                row[f"{condition}, {starts} start: falls"] = f"{k} of {n}"
+        row["reading"] = reading(rows)
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def markdown(frame: pd.DataFrame) -> str:
+    """A frame as a Markdown table (every cell as text)."""
+    lines = ["| " + " | ".join(frame.columns) + " |", "| " + " | ".join(["---"] * frame.shape[1])
+             + " |"]  # fmt: skip
+    lines += [
+        "| " + " | ".join(str(v) for v in row) + " |" for row in frame.itertuples(index=False)
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m protocols.probe",
@@ -154,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rows.to_parquet(args.out)
     print(summary(rows).to_string(index=False))
+    print(f"reading (docs/fidelity.md): {reading(rows)}")
     print(f"{len(rows)} episodes in {args.out}")
     return 0
 

@@ -69,3 +69,39 @@ def test_bad_input_says_what_is_valid(stored, capsys):
     with pytest.raises(SystemExit):
         probe_mod.main([str(stored), "--episode", "9", "--out", "o.parquet"])
     assert "the run has 3" in capsys.readouterr().err
+
+
+def _cells(frozen_own: int, frozen_earlier: int, learning_own: int, n: int = 10) -> pd.DataFrame:
+    rows = [{"condition": "learning", "starts": "stored", "start": 7, "steps": 86, "fell": True}]
+    for condition, starts, falls in (("frozen", "own", frozen_own),
+                                     ("frozen", "earlier", frozen_earlier),
+                                     ("learning", "own", learning_own),
+                                     ("learning", "earlier", 0)):  # fmt: skip
+        rows += [{"condition": condition, "starts": starts, "start": 7 if starts == "own" else 6,
+                  "steps": 50 if j < falls else 1000, "fell": j < falls}
+                 for j in range(n)]  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+@pytest.mark.parametrize(("falls", "want"), [
+    ((7, 3, 0), "the start state"),
+    ((6, 3, 0), "undecided"),
+    ((3, 0, 7), "learning within the episode"),
+    ((4, 0, 9), "undecided"),
+    ((5, 7, 0), "already fragile"),
+    ((0, 8, 8), "learning within the episode; already fragile"),
+    ((0, 0, 3), "undecided"),
+])  # fmt: skip
+def test_the_readings_are_the_pre_declared_thresholds(falls, want):
+    assert probe_mod.reading(_cells(*falls)) == want
+
+
+def test_the_table_has_one_row_per_probe():
+    frame = probe_mod.table({"a": _cells(0, 0, 2), "b": _cells(7, 1, 0)})
+    assert frame["collapse"].tolist() == ["a", "b"]
+    assert frame.loc[0, "learning, own start: falls"] == "2 of 10"
+    assert frame.loc[1, "frozen, own start: falls"] == "7 of 10"
+    assert frame["reading"].tolist() == ["undecided", "the start state"]
+    assert frame.loc[0, "stored episode E (steps)"] == 86 and frame.loc[0, "E"] == 7
+    text = probe_mod.markdown(frame)
+    assert text.splitlines()[0].startswith("| collapse | E |") and len(text.splitlines()) == 4
