@@ -12,6 +12,11 @@ of ``SAMPLED``, which a training run samples every ``DIAGNOSE_EVERY``-th update 
 measures at every step) are written to ``--out``, one row per step with its episode and step.
 Measuring the gradient norms at every step changes nothing the run learns: they are extra
 backward passes whose results only the metrics read.
+
+A run computed another way than this machine computes (``spec.json``'s ``computation``: e.g.
+AVX-512 kernels there, AVX2 here) is refused: its replay would not be the run.
+``--any-computation`` replays it anyway and reports the first episode that differs, which
+measures how far a run's numbers carry to this machine.
 """
 
 from __future__ import annotations
@@ -70,10 +75,14 @@ class Session:
     episode: int
 
 
-def start(run_dir: Path, checkpoint: Path | None = None) -> Session:
+def start(
+    run_dir: Path, checkpoint: Path | None = None, *, any_computation: bool = False
+) -> Session:
     """Set up the run of ``run_dir`` for replaying: from episode 0, or from ``checkpoint``
     (the run's own, or an archived copy). Raises ``ValueError`` for a run that cannot be
-    replayed here (not seed-batched, or computed differently from this machine)."""
+    replayed here: not seed-batched, or computed differently from this machine
+    (:func:`protocols.run.computation`) unless ``any_computation``, which replays it anyway to
+    find where this machine's numbers depart from the store's."""
     from protocols.spec import import_plugins
 
     run_dir = Path(run_dir)
@@ -85,10 +94,11 @@ def start(run_dir: Path, checkpoint: Path | None = None) -> Session:
     if not methods.batchable(spec.method):
         raise ValueError(f"method {spec.method!r} has no seed-batched implementation to replay")
     resolved = run_mod.resolve(spec)
-    if resolved.computation != record.get("computation"):
+    if resolved.computation != record.get("computation") and not any_computation:
         raise ValueError(
             f"{run_dir} was computed with {record.get('computation')}, this machine computes "
-            f"{resolved.computation}: the replay would not be the run"
+            f"{resolved.computation}: the replay would not be the run (--any-computation "
+            "replays it anyway, to find the first episode that differs)"
         )
     stored = _stored_rows(run_dir).set_index("episode")
     torch.set_num_threads(1)
@@ -190,15 +200,16 @@ def replay(
     checkpoint: Path | None = None,
     until: int | None = None,
     progress: Callable[[str], None] | None = None,
+    any_computation: bool = False,
 ) -> pd.DataFrame:
     """Replay the run of ``run_dir`` up to episode ``until`` (default: the end of ``log``) and
     return the per-step rows of the episodes in ``log``; raise :class:`ReplayMismatch` at the
     first episode whose steps or score differ from the stored one. ``progress``, if given, is
-    called with one line per replayed episode."""
+    called with one line per replayed episode; ``any_computation``: as in :func:`start`."""
     until = (log.stop if until is None else until) if len(log) else until
     if until is None:
         raise ValueError("replay needs an episode to replay until (a --log range or until)")
-    session = start(run_dir, checkpoint)
+    session = start(run_dir, checkpoint, any_computation=any_computation)
     try:
         return pd.DataFrame(advance(session, until, log, progress))
     finally:
@@ -240,13 +251,26 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="start from this checkpoint of the run (default: episode 0)",
     )
-    args = parser.parse_args(argv)
-    steps = replay(
-        args.run_dir,
-        args.log,
-        checkpoint=args.checkpoint,
-        progress=lambda line: print(line, file=sys.stderr, flush=True),
+    parser.add_argument(
+        "--any-computation",
+        action="store_true",
+        help="replay a run computed another way than this machine computes (e.g. another "
+        "CPU capability): it stops, with exit status 1, at the first episode that differs",
     )
+    args = parser.parse_args(argv)
+    try:
+        steps = replay(
+            args.run_dir,
+            args.log,
+            checkpoint=args.checkpoint,
+            progress=lambda line: print(line, file=sys.stderr, flush=True),
+            any_computation=args.any_computation,
+        )
+    except ReplayMismatch as err:
+        if not args.any_computation:
+            raise
+        print(f"differs from the store: {err}")
+        return 1
     args.out.parent.mkdir(parents=True, exist_ok=True)
     steps.to_parquet(args.out)
     print(

@@ -61,3 +61,35 @@ def test_bad_ranges_are_refused(stored):
         replay_mod.replay(stored[0], range(2, 5))
     with pytest.raises(SystemExit):
         replay_mod.main([str(stored[0]), "--log", "x-y", "--out", "o.parquet"])
+
+
+def _copy(run, tmp_path):
+    import shutil
+
+    shutil.copytree(run, tmp_path / run.name)
+    return tmp_path / run.name
+
+
+def test_a_run_computed_another_way_is_refused_unless_asked(stored, tmp_path, capsys):
+    import json
+
+    run = _copy(stored[1], tmp_path)
+    record = json.loads((run / "spec.json").read_text())
+    record["computation"]["cpu_capability"] = "avx512-elsewhere"
+    (run / "spec.json").write_text(json.dumps(record))
+    with pytest.raises(ValueError, match=r"avx512-elsewhere.*--any-computation"):
+        replay_mod.replay(run, range(0, 1))
+    # the computation is in fact this machine's, so the replay asked for matches the store
+    steps = replay_mod.replay(run, range(0, 2), any_computation=True)
+    assert sorted(steps["episode"].unique()) == [0, 1]
+    # an episode that differs is then a finding: exit status 1 and the episode, no traceback
+    episodes = pd.read_parquet(run / "episodes.parquet")
+    episodes.loc[episodes["episode"] == 1, "steps"] += 1
+    episodes.to_parquet(run / "episodes.parquet")
+    out = tmp_path / "o.parquet"
+    args = [str(run), "--log", "0-2", "--out", str(out)]
+    assert replay_mod.main([*args, "--any-computation"]) == 1
+    assert "differs from the store: episode 1:" in capsys.readouterr().out
+    assert not out.exists()
+    with pytest.raises(ValueError, match="computed with"):
+        replay_mod.main(args)
