@@ -9,9 +9,13 @@ the command, is the one exception and lives on the top floor). Main names:
 - :class:`FlatTDAmsProp`: td-AmsProp (TLaProp with float amsgrad) over a flat buffer.
 """
 
-from fffb.agent import Agent
-from fffb.config import FFFBConfig
-from fffb.method import FFFBAgent
-from fffb.optim import FlatParams, FlatTDAmsProp
+from fffb import blas
+
+blas.enable()  # before any module here runs a matrix product (fffb.blas)
+
+from fffb.agent import Agent  # noqa: E402
+from fffb.config import FFFBConfig  # noqa: E402
+from fffb.method import FFFBAgent  # noqa: E402
+from fffb.optim import FlatParams, FlatTDAmsProp  # noqa: E402
 
 __all__ = ["Agent", "FFFBAgent", "FFFBConfig", "FlatParams", "FlatTDAmsProp"]

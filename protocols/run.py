@@ -196,12 +196,16 @@ def computation(spec: RunSpec) -> dict[str, Any]:
     """How ``spec``'s numbers are computed in this process, beyond its configuration: the kernels
     of the seed-batched method (``fused``: :mod:`fffb.fused`, ``compiled``:
     :mod:`fffb.compiled`, or ``eager``; the same for a run alone and in a group of any size),
-    ATen's CPU capability (SIMD width: AVX2 and AVX-512 round some functions differently) and
-    the torch version. A seed's numbers depend on these and on nothing else of the machine or the
-    batch; ``spec.json`` records them per session."""
+    ATen's CPU capability (SIMD width: AVX2 and AVX-512 round some functions differently),
+    MKL's code-path mode (:mod:`fffb.blas`) and the torch version. A seed's numbers depend on
+    these and on nothing else of the machine or the batch; ``spec.json`` records them per
+    session."""
+    from fffb import blas
+
     return {
         "kernels": methods.kernels(spec.method),
         "cpu_capability": torch.backends.cpu.get_cpu_capability().lower(),
+        "blas": blas.mode(),
         "torch": torch.__version__,
     }
 
