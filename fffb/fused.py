@@ -90,13 +90,26 @@ def _seed_dim_dynamic(*tensors: torch.Tensor) -> None:
         torch._dynamo.maybe_mark_dynamic(t, 0)
 
 
-def _two_rows(fn, args: tuple, written: Sequence[int]) -> None:
+#: (kernel, argument position, shape, dtype) -> a two-row scratch tensor for :func:`_two_rows`
+_scratch: dict[tuple, torch.Tensor] = {}
+
+
+def _two_rows(name: str, fn, args: tuple, written: Sequence[int]) -> None:
     """Call ``fn`` on a one-seed batch as on two identical seeds, and copy row 0 of the tensors
     it writes (positions ``written``) back. The compiler specialises a batch of one (another
     kernel, which rounds differently); two rows take the kernel every larger batch takes, so a
-    seed alone gets the numbers it gets in any group. Costs two copies of the state at N = 1."""
-    padded = [a.expand(2, *a.shape[1:]).clone() if isinstance(a, torch.Tensor) and a.dim() >= 1
-              and a.shape[0] == 1 else a for a in args]  # fmt: skip
+    seed alone gets the numbers it gets in any group. The two rows live in scratch tensors kept
+    per kernel and argument (a fresh pair of ~1 MB rows per state tensor and step cost ~7 ms of
+    a ~75 ms step in allocation); each call copies the seed into both rows."""
+    padded = []
+    for i, a in enumerate(args):
+        if isinstance(a, torch.Tensor) and a.dim() >= 1 and a.shape[0] == 1:
+            key = (name, i, tuple(a.shape), a.dtype)
+            buf = _scratch.get(key)
+            if buf is None:
+                buf = _scratch[key] = torch.empty((2, *a.shape[1:]), dtype=a.dtype)
+            a = buf.copy_(a.expand(2, *a.shape[1:]))
+        padded.append(a)
     fn(*padded)
     for i in written:
         args[i].copy_(padded[i][:1])
@@ -106,7 +119,7 @@ def _two_rows(fn, args: tuple, written: Sequence[int]) -> None:
 def gradient(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model: bool) -> None:
     args = (g, grad, e1, e2, c1, c2, model_weight, neg_coef)
     if g.shape[0] == 1:
-        _two_rows(lambda *a: gradient(*a, trace_model), args, written=(1, 2, 3))
+        _two_rows("gradient", lambda *a: gradient(*a, trace_model), args, written=(1, 2, 3))
         return
     _seed_dim_dynamic(*args)
     _get("gradient", _gradient)(g, grad, e1, e2, c1, c2, model_weight, neg_coef, trace_model)
@@ -123,7 +136,7 @@ def td_amsprop(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim, dof,
             td_amsprop(p, gr, sq, mx, avg, wt, dim, dof, numels, beta1, beta2, amsgrad, bc2, eps,
                        size, use_max)  # fmt: skip
 
-        _two_rows(step, args, written=(0, 2, 3, 4, 5))
+        _two_rows("td_amsprop", step, args, written=(0, 2, 3, 4, 5))
         return
     _seed_dim_dynamic(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, bc2_sqrt, step_size)
     _get("td_amsprop", _td_amsprop)(param, grad, exp_avg_sq, max_exp_avg_sq, exp_avg, w_t, dim,
