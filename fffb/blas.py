@@ -17,6 +17,7 @@ default; :func:`mode` says which mode a process has, and every run records it
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import warnings
 from pathlib import Path
@@ -33,6 +34,7 @@ _MODES = {1: "off", 2: "auto", 3: "compatible", 4: "sse2", 6: "ssse3", 7: "sse4_
 _AUTO = 2
 
 
+@functools.cache
 def _service():
     """(mkl_cbwr_get, mkl_cbwr_set) from torch's CPU library, or None where torch has no MKL."""
     if not torch.backends.mkl.is_available():

@@ -14,7 +14,8 @@ whatever the batch, built only from kernels that compute each element identicall
 tail (checked on this CPU by ``tests/test_invariant.py``: exp, log, sigmoid, the arithmetic
 operators, and their backward passes). Every seed-batched part of the method and the baselines
 uses them, so a seed gives the same trajectory alone (``fffb train``), in any group of a sweep, and
-beside any other seeds.
+beside any other seeds. Matrix products go to torch's BLAS, which must compute a seed's rows as
+it does for that seed alone wherever they sit in memory: :mod:`fffb.blas` sees to that.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ where MKL's default does depend on it), and every run records the mode."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -42,7 +43,7 @@ def test_mkl_used_before_fffb_keeps_its_default_and_says_so():
         "    import fffb.blas as b, fffb\n"
         "print(b.mode(), any('MKL_CBWR=AUTO' in str(w.message) for w in caught))\n"
     )
-    env = {k: v for k, v in __import__("os").environ.items() if k != "MKL_CBWR"}
+    env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          check=True).stdout.split()  # fmt: skip
     assert out == ["off", "True"]
