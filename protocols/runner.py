@@ -126,7 +126,7 @@ def _execute(
 
     def progress(row: dict[str, Any]) -> None:
         if events is not None:
-            events.put(("episode", str(run_dir), row["episode"], row["score"], row.get("w")))
+            events.put(_episode_event(run_dir, row))
 
     try:
         (run_dir / store.ERROR).unlink(missing_ok=True)
@@ -174,7 +174,7 @@ def _execute_group(
 
     def progress(i: int, row: dict[str, Any]) -> None:
         if events is not None:
-            events.put(("episode", str(run_dirs[i]), row["episode"], row["score"], row.get("w")))
+            events.put(_episode_event(run_dirs[i], row))
 
     try:
         for run_dir in run_dirs:
@@ -250,6 +250,12 @@ class _Progress:
         # report, so rate and ETA count only this session's work
         self.episodes_total = sum(p.spec.episodes for p in todo)
         self.episodes_done = 0
+        # online steps: an RL run's episodes grow as it learns (cart-pole: ~20 to 1,000 steps),
+        # so an ETA from the episodes so far is too short; the second ETA takes every episode
+        # left to its step limit at this sweep's step rate
+        self.limits = {str(p.run_dir): _step_limit(p.spec) for p in todo}
+        self.steps_done = 0
+        self.limit_left = sum(p.spec.episodes * (self.limits[str(p.run_dir)] or 0) for p in todo)
         self.seen: set[str] = set()  # runs that reported an episode in this sweep
         self.start = self.last_line = time.monotonic()
         self.every_s = every_s
@@ -263,13 +269,20 @@ class _Progress:
         )
         self.bars: dict[str, Any] = {}
 
-    def episode(self, run_dir: str, episode: int, score: float, w: float | None) -> None:
+    def episode(self, run_dir: str, episode: int, score: float, w: float | None,
+                steps: int | None = None) -> None:  # fmt: skip
+        limit = self.limits.get(run_dir) or 0
         if run_dir not in self.seen:  # a resumed run's earlier episodes are not this sweep's
             self.seen.add(run_dir)
             self.episodes_total -= episode
+            self.limit_left -= episode * limit
             self.overall.total = self.episodes_total
         self.episodes_done += 1
+        self.limit_left -= limit
+        self.steps_done += steps or 0
         self.overall.update(1)
+        if self.tty and self.steps_done:
+            self.overall.set_postfix_str(self.eta().partition("; ")[2], refresh=False)
         if self.tty:
             self._bar(run_dir, episode, score, w)
         elif self.enabled and time.monotonic() - self.last_line >= self.every_s:
@@ -300,19 +313,34 @@ class _Progress:
         bar.set_postfix(post, refresh=True)
 
     def _line(self) -> None:
-        """One plain progress line: runs done, episodes trained of this sweep's, rate, ETA."""
-        self.last_line = now = time.monotonic()
-        rate = self.episodes_done / max(now - self.start, 1e-9)
-        left = max(self.episodes_total - self.episodes_done, 0)
-        eta = _duration(left / rate) if rate > 0 else "?"
+        """One plain progress line: runs done, episodes trained of this sweep's, rate, and the
+        ETA at the episodes' lengths so far and, where the runs' step limits are known, with
+        every episode left at its limit (:meth:`eta`)."""
+        self.last_line = time.monotonic()
         running = len(self.seen & self.by_dir.keys())
         print(
             f"[{time.strftime('%H:%M:%S')}] runs {self.runs_done}/{self.runs_total} done, "
             f"{running} running; episodes {self.episodes_done}/{self.episodes_total} of this "
-            f"sweep; {rate:.2f} ep/s; ETA {eta}",
+            f"sweep; {self.eta()}",
             file=self.stream,
             flush=True,
         )
+
+    def eta(self) -> str:
+        """The rate and the time left: at the episodes' mean length so far and, when steps are
+        reported and the step limits known, with every episode left running to its step limit
+        at this sweep's step rate (a learning run's episodes grow from a few dozen steps to the
+        limit, so the first is far too short for a sweep that has just begun)."""
+        elapsed = max(time.monotonic() - self.start, 1e-9)
+        rate = self.episodes_done / elapsed
+        left = max(self.episodes_total - self.episodes_done, 0)
+        text = f"{rate:.2f} ep/s; ETA {_duration(left / rate) if rate > 0 else '?'}"
+        step_rate = self.steps_done / elapsed
+        if step_rate > 0 and self.limit_left > 0 and all(self.limits.values()):
+            upper = _duration(self.limit_left / step_rate)
+            text += f" at the episode lengths so far, {upper} if every episode left runs to its "
+            text += "step limit"
+        return text
 
     def finished(self, run_dir: str, done: bool = True) -> None:
         bar = self.bars.pop(run_dir, None)
@@ -328,6 +356,25 @@ class _Progress:
         for bar in self.bars.values():
             bar.close()
         self.overall.close()
+
+
+def _episode_event(run_dir: Path, row: dict[str, Any]) -> tuple:
+    """A worker's report of an episode it trained (:meth:`_Progress.episode` takes it)."""
+    return ("episode", str(run_dir), row["episode"], row["score"], row.get("w"), row.get("steps"))
+
+
+def _step_limit(spec: Any) -> int | None:
+    """The run's episode step limit (its ``max_episode_steps``, else its task's), None when
+    unknown."""
+    limit = getattr(spec, "max_episode_steps", None)
+    if limit is None:
+        from tasks.registry import UnknownTaskError, get
+
+        try:
+            limit = get(spec.task).max_episode_steps
+        except (AttributeError, UnknownTaskError):  # no task named, or an unregistered one
+            return None
+    return int(limit) if limit else None
 
 
 def _duration(seconds: float) -> str:

@@ -495,3 +495,37 @@ def test_progress_off_a_terminal_is_plain_lines_with_the_sweep_eta():
     assert len(lines) == 3 and all("ETA" in ln for ln in lines)
     assert "episodes 2/160 of this sweep" in lines[1]
     assert lines[-1].split("] ")[1].startswith("runs 2/3 done")
+
+
+def test_the_eta_also_says_how_long_if_every_episode_left_runs_to_its_step_limit(monkeypatch):
+    """Learning runs' episodes grow (cart-pole: ~20 steps to 1,000), so the sweep's ETA at the
+    episodes' lengths so far is too short; the line adds the time at the step limit."""
+    import io
+    from types import SimpleNamespace
+
+    clock = [1000.0]
+    monkeypatch.setattr(runner.time, "monotonic", lambda: clock[0])
+
+    def planned(name, task, episodes):
+        spec = SimpleNamespace(episodes=episodes, task=task, max_episode_steps=None)
+        return SimpleNamespace(run_dir=Path(name), label=name, spec=spec)
+
+    runs = [planned(f"/r{i}", "cartpole-bullet", 100) for i in range(2)]
+    stream = io.StringIO()
+    prog = runner._Progress(runs, 0, enabled=True, stream=stream, every_s=1e9, tty=False)
+    prog.episode("/r0", 0, 10.0, 0.5, 10)
+    prog.episode("/r1", 40, 30.0, 0.5, 30)  # resumed at episode 40: 60 episodes left to train
+    clock[0] += 100.0  # 2 episodes, 40 steps in 100 s
+    # 158 episodes left: at 0.02 ep/s 7,900 s; at their limit (1,000 steps) and 0.4 steps/s
+    # (99 + 59) x 1,000 / 0.4 = 395,000 s
+    assert prog.eta() == ("0.02 ep/s; ETA 2 h 11 min at the episode lengths so far, 109 h 43 "
+                          "min if every episode left runs to its step limit")  # fmt: skip
+    # a run of an unregistered task has no known limit: only the first ETA
+    other = runner._Progress(
+        [planned("/x", "no-such-task", 10)], 0, enabled=True, stream=stream, every_s=1e9, tty=False
+    )
+    other.episode("/x", 0, 5.0, None, 5)
+    clock[0] += 10.0
+    assert other.eta() == "0.10 ep/s; ETA 1 min 30 s"
+    prog.close()
+    other.close()
