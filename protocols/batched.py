@@ -4,13 +4,16 @@ differs) trained together by one batched agent (:class:`fffb.agent.BatchedAgent`
 
 Each run is still its own run in the results store, with its own seeds, envs, rows and files
 exactly as a single run has them (:mod:`protocols.run`). An episode that ends resets that run
-alone, while the others go on. A run that reaches the next checkpoint / evaluation point, its
-last episode or diverges leaves the batch (its state is copied back into the group), so the
+alone, while the others go on. A run that reaches a checkpoint writes it (in the single-seed
+agent's format, from its row of the batch) and trains on; a run that reaches an evaluation point,
+its last episode or diverges leaves the batch (its state is copied back into the group), so the
 batch only ever holds seeds that learn; once every run is at its point, the due evaluations run
-batched (deterministic acting of all their seeds at once, each on its own eval env) and the
-checkpoints are written per run, in the single-seed agent's format. A group therefore resumes
-from the same files as single runs do, and an interrupted group resumes to the identical
-result."""
+batched (deterministic acting of all their seeds at once, each on its own eval env). Checkpoints
+do not wait for the group because a batched step costs a fixed part plus a part per seed: a run
+that waited at each checkpoint for the slowest one would make the group take, per checkpoint
+interval, as many steps as its longest run there, at the fixed cost each. A group resumes from
+the same files as single runs do (each run from its own last checkpoint, wherever the others
+are), and an interrupted group resumes to the identical result."""
 
 from __future__ import annotations
 
@@ -40,14 +43,13 @@ def group_key(spec: RunSpec) -> str:
 
 
 def _next_stop(spec: RunSpec, episode: int, stop_after: int | None) -> int:
-    """The next episode count after ``episode`` where the run must pause (evaluation,
-    checkpoint, the end, or ``stop_after``)."""
+    """The next episode count after ``episode`` where the run must leave its batch (an
+    evaluation, the end, or ``stop_after``). Checkpoints are not among them: a run writes its
+    checkpoint and trains on (:func:`_train_phase`)."""
     stops = [spec.episodes]
     if spec.eval is not None and spec.eval.episodes >= 1 and spec.eval.every > 0:
         every = spec.eval.every
         stops.append((episode // every + 1) * every)
-    if spec.checkpoint_every:
-        stops.append((episode // spec.checkpoint_every + 1) * spec.checkpoint_every)
     if stop_after is not None:
         stops.append(max(stop_after, episode))
     return min(s for s in stops if s > episode) if any(s > episode for s in stops) else episode
@@ -119,6 +121,14 @@ def train_group(
         results[i] = run_mod.finish(outs[i], rows[i], eval_rows[i], policy)
         finished[i] = True
 
+    def checkpoint(i: int, batch: BatchedAgent, pos: int) -> None:
+        """Run i (row ``pos`` of the training batch) ended an episode and trains on: its
+        checkpoint, when one is due."""
+        every = specs[i].checkpoint_every
+        if every and episode[i] % every == 0:
+            run_mod.save_checkpoint(outs[i], episode[i], batch.seed_state(pos), rows[i],
+                                    eval_rows[i])  # fmt: skip
+
     for i in range(n):
         if stop_after is not None and episode[i] >= stop_after:
             stopped[i] = True
@@ -128,7 +138,7 @@ def train_group(
             break
         stops = {i: _next_stop(specs[i], episode[i], stop_after) for i in active}
         _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
-                     should_stop)  # fmt: skip
+                     should_stop, checkpoint)  # fmt: skip
         interrupted = should_stop is not None and should_stop()
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
         due = [i for i in active if not diverged[i] and specs[i].eval is not None
@@ -157,9 +167,11 @@ def train_group(
 
 
 def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
-                 should_stop=None) -> None:  # fmt: skip
+                 should_stop=None, checkpoint=None) -> None:  # fmt: skip
     """Step the runs ``active`` (one batch of their seeds) until each reaches ``stops[i]``
-    episodes, diverges, or ends an episode after ``should_stop()`` turned True."""
+    episodes, diverges, or ends an episode after ``should_stop()`` turned True. After every other
+    episode that ends, ``checkpoint(i, batch, pos)`` may save run i (row ``pos`` of ``batch``)
+    before it starts its next episode."""
     batch = core.subset(active)
     members = list(active)  # run index of each batch row
     obs: list[np.ndarray] = []
@@ -215,6 +227,8 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
             if episode[i] >= stops[i] or (should_stop is not None and should_stop()):
                 leave.append(pos)
             else:
+                if checkpoint is not None:
+                    checkpoint(i, batch, pos)
                 start(pos)
         if leave:
             core.assign([members[p] for p in leave], batch, leave)

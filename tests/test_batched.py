@@ -367,6 +367,52 @@ def test_single_run_checkpoint_resumes_in_a_group_and_back(tmp_path):
         pd.testing.assert_frame_equal(_frames(a)[0], _frames(b)[0])
 
 
+def test_group_checkpoint_written_while_others_train_resumes_alone(tmp_path):
+    """A checkpoint a run writes from its row of the batch, the others training on, is the
+    single-seed agent's: the run resumed alone by train_run ends as the uncut run does."""
+    import pandas as pd
+
+    from protocols.batched import train_group
+    from protocols.train import train_run
+
+    specs = [_spec(s, episodes=6, eval=None) for s in (7, 8, 9)]
+    cut = [tmp_path / "cut" / s.run_id for s in specs]
+    train_group(specs, cut, stop_after=3)  # each run checkpoints after its episode 2
+    for spec, d in zip(specs, cut, strict=True):
+        train_run(spec, d)
+        ref = tmp_path / "ref" / spec.run_id
+        train_run(spec, ref)
+        pd.testing.assert_frame_equal(_frames(ref)[0], _frames(d)[0])
+
+
+def test_runs_do_not_wait_for_each_other_at_checkpoints(tmp_path, monkeypatch):
+    """Without evaluations, a group takes as many batched steps as its longest run has steps:
+    a run at a checkpoint writes it and trains on (waiting there for the slowest run would add,
+    per checkpoint interval, the gap to the longest run of that interval)."""
+    import pandas as pd
+
+    from fffb.method import BatchedFFFB
+    from protocols import store
+    from protocols.batched import train_group
+
+    calls = []
+    act = BatchedFFFB.act
+
+    def counted(self, *args, **kwargs):
+        calls.append(self.n)
+        return act(self, *args, **kwargs)
+
+    monkeypatch.setattr(BatchedFFFB, "act", counted)
+    specs = [_spec(s, episodes=6, eval=None, checkpoint_every=1) for s in (0, 1, 2, 3)]
+    dirs = [tmp_path / s.run_id for s in specs]
+    train_group(specs, dirs)
+    steps = [pd.read_parquet(d / store.EPISODES)["steps"].to_numpy() for d in dirs]
+    per_episode = np.stack(steps)
+    assert (per_episode.max(axis=0) != per_episode.min(axis=0)).any()  # the runs differ
+    assert len(calls) == max(s.sum() for s in steps)
+    assert sum(calls) == sum(s.sum() for s in steps)
+
+
 def test_plan_groups_splits_for_the_workers(monkeypatch, tmp_path):
     from protocols import methods, runner
     from protocols.runner import PlannedRun
