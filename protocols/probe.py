@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from protocols import markdown as md
 from protocols import replay as replay_mod
 
 __all__ = ["READINGS", "main", "markdown", "probe", "reading", "summary", "table"]
@@ -159,12 +160,7 @@ def table(probes: dict[str, pd.DataFrame]) -> pd.DataFrame:
 
 def markdown(frame: pd.DataFrame) -> str:
     """A frame as a Markdown table (every cell as text)."""
-    lines = ["| " + " | ".join(frame.columns) + " |", "| " + " | ".join(["---"] * frame.shape[1])
-             + " |"]  # fmt: skip
-    lines += [
-        "| " + " | ".join(str(v) for v in row) + " |" for row in frame.itertuples(index=False)
-    ]
-    return "\n".join(lines)
+    return md.frame(frame)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from protocols import markdown as md
 from reports.data import Section
 from reports.tables import POLICIES, final_evals, paired
 
@@ -89,10 +90,7 @@ def markdown(table: pd.DataFrame, clean: str = "none") -> str:
     failures = [clean, *[f for f in dict.fromkeys(table["failure"]) if f != clean]]
     head = ["policy", "runs", f"{clean} [95% CI]"]
     head += [f"{f} [95% CI] | change [95% CI]" for f in failures[1:]]
-    lines = [
-        "| " + " | ".join(head) + " |",
-        "| " + " | ".join(["---"] * (2 + 2 * len(failures) - 1)) + " |",
-    ]
+    rows = []
     for policy, g in table.groupby("policy", sort=False):
         by = g.set_index("failure")
         cells = [policy, str(int(by["runs"].max()))]
@@ -106,30 +104,27 @@ def markdown(table: pd.DataFrame, clean: str = "none") -> str:
                 cells.append(
                     f"{r['change']:+.1f} [{r['change_low']:+.1f}, {r['change_high']:+.1f}]"
                 )
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows.append(cells)
+    # a failure's header cell spans its two columns (score, change)
+    return md.table(head, rows, ["---"] * (2 + 2 * len(failures) - 1))
 
 
 def runs_markdown(section: Section, blocks: int = 10) -> str:
     """One row per done run: its training score averaged over consecutive blocks of ``blocks``
     episodes, its final score (the task's success window) and mean w over that window."""
     done = section.done.sort_values("seed")
-    lines = []
+    head, rows = None, []
     for r in done.itertuples():
         ep = section.episodes[section.episodes["run_id"] == r.run_id].sort_values("episode")
         score = ep["score"].to_numpy(float)
         means = [score[i : i + blocks].mean() for i in range(0, len(score), blocks)]
-        if not lines:
-            head = [f"{i}-{min(i + blocks, len(score)) - 1}" for i in range(0, len(score), blocks)]
-            lines = [
-                f"| seed | score, mean of episodes {' / '.join(head)} | final score | final w |",
-                "| --- | --- | --- | --- |",
-            ]
-        lines.append(
-            f"| {r.seed} | {' / '.join(f'{m:.0f}' for m in means)} | {r.final_score:.1f} | "
-            f"{r.final_w:.2f} |"
-        )
-    return "\n".join(lines)
+        if head is None:  # the first run's episodes name the blocks
+            spans = [f"{i}-{min(i + blocks, len(score)) - 1}" for i in range(0, len(score), blocks)]
+            head = ["seed", f"score, mean of episodes {' / '.join(spans)}", "final score",
+                    "final w"]  # fmt: skip
+        rows.append([r.seed, " / ".join(f"{m:.0f}" for m in means), f"{r.final_score:.1f}",
+                     f"{r.final_w:.2f}"])  # fmt: skip
+    return "" if head is None else md.table(head, rows)
 
 
 def per_run_markdown(section: Section, clean: str = "none") -> str:
@@ -144,14 +139,14 @@ def per_run_markdown(section: Section, clean: str = "none") -> str:
     changes = {(f, p): _run_changes(extra, p, f, clean) for f in failures for p in pols}
     head = ["seed", *[f"{p} ({clean})" for p in pols]]
     head += [f"{p}: change, {f}" for f in failures for p in pols]
-    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
+    rows = []
     seeds = section.done.set_index("run_id")["seed"]
     for run_id in sorted(set(extra["run_id"]), key=lambda r: seeds.get(r, -1)):
         cells = [str(seeds.get(run_id, "?"))]
         cells += [f"{clean_means.get((run_id, p), np.nan):.1f}" for p in pols]
         cells += [f"{changes[f, p].get(run_id, np.nan):+.1f}" for f in failures for p in pols]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows.append(cells)
+    return md.table(head, rows)
 
 
 def main(argv: list[str] | None = None) -> int:

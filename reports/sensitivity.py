@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from protocols import markdown as md
 from protocols import store
 from reports import metrics
 
@@ -223,15 +224,8 @@ def long_display(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=columns)
 
 
-def _markdown(display: pd.DataFrame) -> str:
-    lines = ["| " + " | ".join(display.columns) + " |",
-             "| " + " | ".join(["---"] * display.shape[1]) + " |"]  # fmt: skip
-    lines += ["| " + " | ".join(row) + " |" for row in display.itertuples(index=False)]
-    return "\n".join(lines)
-
-
 def long_markdown(table: pd.DataFrame) -> str:
-    return _markdown(long_display(table))
+    return md.frame(long_display(table))
 
 
 def _err(point: np.ndarray, lo: pd.Series, hi: pd.Series) -> np.ndarray:
@@ -296,7 +290,7 @@ def display(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def markdown(table: pd.DataFrame) -> str:
-    return _markdown(display(table))
+    return md.frame(display(table))
 
 
 def figure(table: pd.DataFrame):

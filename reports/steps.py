@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from protocols import markdown as md
 from protocols.replay import episode_range
 
 __all__ = ["figure", "main", "markdown", "table"]
@@ -124,7 +125,7 @@ def markdown(tab: pd.DataFrame) -> str:
     head = ["episode"] + (["steps from"] if binned else []) + list(COLUMNS.values())
     head += [f"{o} min / max" for o in obs]
     align = ["---:"] * (len(head) - len(obs)) + ["---"] * len(obs)
-    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(align) + " |"]
+    rows = []
     for r in tab.itertuples(index=False):
         r = r._asdict()
         cells = [str(r["episode"])] + ([str(r["step"])] if binned else [])
@@ -142,8 +143,8 @@ def markdown(tab: pd.DataFrame) -> str:
             _g(r["eta_fb"], 4),
         ]
         cells += [f"{r[f'{o}_min']:+.2f} / {r[f'{o}_max']:+.2f}" for o in obs]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows.append(cells)
+    return md.table(head, rows, align)
 
 
 def figure(steps: pd.DataFrame, *, episodes: range | None = None, obs: tuple[int, ...] = ()):
