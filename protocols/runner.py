@@ -116,6 +116,8 @@ def _execute(
     stop: Any = None,
 ) -> dict[str, Any]:
     """Worker body: train one run; report progress to ``events``; never raise."""
+    if stop is not None and stop.is_set():
+        return _not_started([run_dir])[0]
     import torch
 
     from protocols.spec import import_plugins
@@ -147,6 +149,13 @@ def _execute(
         }
 
 
+def _not_started(run_dirs: list[Path]) -> list[dict[str, Any]]:
+    """The report of runs left out because the sweep was told to stop before they began: the pool
+    had already queued them (it hands a worker its next item before the last ends), so they reach
+    a worker after the stop and must not start (each would train an episode first)."""
+    return [{"run_dir": str(d), "status": "not started", "wall_s": 0.0} for d in run_dirs]
+
+
 def _outcome(result: Any, wall_s: float) -> dict[str, Any]:
     """A worker's report of one run's RunResult."""
     status = "done" if result.interrupted_at is None else "interrupted"
@@ -163,6 +172,8 @@ def _execute_group(
 ) -> list[dict[str, Any]]:
     """Worker body for a batch of runs (one group): train them together; never raise (a failure
     is recorded in every run of the batch that is not done)."""
+    if stop is not None and stop.is_set():
+        return _not_started(run_dirs)
     import torch
 
     from protocols.batched import train_group
@@ -551,15 +562,15 @@ def _run_local(
                     for fut in list(pending):
                         if fut.cancel():
                             pending.discard(fut)
-                            results += [{"run_dir": str(p.run_dir), "status": "not started",
-                                         "wall_s": 0.0} for p in futures[fut]]  # fmt: skip
+                            results += _not_started([p.run_dir for p in futures[fut]])
                 for fut in finished:
                     if fut.cancelled():
                         continue
                     out = fut.result()
                     for result in out if isinstance(out, list) else [out]:
                         results.append(result)
-                        prog.finished(result["run_dir"], result["status"] != "interrupted")
+                        done = result["status"] not in ("interrupted", "not started")
+                        prog.finished(result["run_dir"], done)
         _drain(events, prog)
     return results
 

@@ -529,3 +529,21 @@ def test_the_eta_also_says_how_long_if_every_episode_left_runs_to_its_step_limit
     assert other.eta() == "0.10 ep/s; ETA 1 min 30 s"
     prog.close()
     other.close()
+
+
+def test_work_that_reaches_a_worker_after_the_stop_does_not_start(tmp_path):
+    """The pool hands a worker its next item before the last one ends, so after a stop queued
+    items still arrive: a run or a group that arrives then reports ``not started`` and writes
+    nothing, rather than train an episode first."""
+    import threading
+
+    stop = threading.Event()
+    stop.set()
+    specs = [RunSpec(task="cartpole-bullet", method="fffb", seed=s, episodes=2,
+                     max_episode_steps=10) for s in (0, 1)]  # fmt: skip
+    dirs = [tmp_path / s.run_id for s in specs]
+    out = runner._execute(specs[0], dirs[0], stop=stop)
+    assert out == {"run_dir": str(dirs[0]), "status": "not started", "wall_s": 0.0}
+    outs = runner._execute_group(specs, dirs, stop=stop)
+    assert [o["status"] for o in outs] == ["not started"] * 2
+    assert not any(d.exists() for d in dirs)
