@@ -7,8 +7,9 @@ exactly as a single run has them (:mod:`protocols.run`). An episode that ends re
 alone, while the others go on. A run that reaches a checkpoint writes it (in the single-seed
 agent's format, from its row of the batch) and trains on; a run that reaches an evaluation point,
 its last episode or diverges leaves the batch (its state is copied back into the group), so the
-batch only ever holds seeds that learn; once every run is at its point, the due evaluations run
-batched (deterministic acting of all their seeds at once, each on its own eval env). Checkpoints
+batch only ever holds seeds that learn; a run that has ended is written as it leaves (unless an
+evaluation is due), and once every run is at its point, the due evaluations run batched
+(deterministic acting of all their seeds at once, each on its own eval env). Checkpoints
 do not wait for the group because a batched step costs a fixed part plus a part per seed: a run
 that waited at each checkpoint for the slowest one would make the group take, per checkpoint
 interval, as many steps as its longest run there, at the fixed cost each. A group resumes from
@@ -129,6 +130,15 @@ def train_group(
             run_mod.save_checkpoint(outs[i], episode[i], batch.seed_state(pos), rows[i],
                                     eval_rows[i])  # fmt: skip
 
+    def left(i: int) -> None:
+        """Run i left the training batch (its state is back in ``core``): a run that has ended
+        (its last episode, or diverged) with no evaluation due is written now, not when the
+        last run of its group ends."""
+        due = (not diverged[i] and specs[i].eval is not None
+               and specs[i].eval.due(episode[i], specs[i].episodes))  # fmt: skip
+        if (diverged[i] or episode[i] >= specs[i].episodes) and not due:
+            finish(i)
+
     for i in range(n):
         if stop_after is not None and episode[i] >= stop_after:
             stopped[i] = True
@@ -138,7 +148,7 @@ def train_group(
             break
         stops = {i: _next_stop(specs[i], episode[i], stop_after) for i in active}
         _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
-                     should_stop, checkpoint)  # fmt: skip
+                     should_stop, checkpoint, left)  # fmt: skip
         interrupted = should_stop is not None and should_stop()
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
         due = [i for i in active if not diverged[i] and specs[i].eval is not None
@@ -146,6 +156,8 @@ def train_group(
         if due:
             _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes)
         for i in active:
+            if finished[i]:
+                continue
             trained = episode[i]
             if diverged[i] or trained >= specs[i].episodes:
                 finish(i)
@@ -167,11 +179,12 @@ def train_group(
 
 
 def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
-                 should_stop=None, checkpoint=None) -> None:  # fmt: skip
+                 should_stop=None, checkpoint=None, left=None) -> None:  # fmt: skip
     """Step the runs ``active`` (one batch of their seeds) until each reaches ``stops[i]``
     episodes, diverges, or ends an episode after ``should_stop()`` turned True. After every other
     episode that ends, ``checkpoint(i, batch, pos)`` may save run i (row ``pos`` of ``batch``)
-    before it starts its next episode."""
+    before it starts its next episode; ``left(i)`` is told of each run that leaves, once its
+    state is back in ``core``."""
     batch = core.subset(active)
     members = list(active)  # run index of each batch row
     obs: list[np.ndarray] = []
@@ -232,6 +245,9 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
                 start(pos)
         if leave:
             core.assign([members[p] for p in leave], batch, leave)
+            if left is not None:
+                for p in leave:
+                    left(members[p])
             keep = [p for p in range(len(members)) if p not in leave]
             if keep:
                 batch.select(keep)

@@ -413,6 +413,26 @@ def test_runs_do_not_wait_for_each_other_at_checkpoints(tmp_path, monkeypatch):
     assert sum(calls) == sum(s.sum() for s in steps)
 
 
+def test_a_run_that_ends_is_written_while_its_group_trains_on(tmp_path):
+    """A run at its last episode is done (results written) when it leaves the batch, not when
+    the slowest run of its group ends: were the process lost then, its result would be kept."""
+    from protocols import store
+    from protocols.batched import train_group
+
+    specs = [_spec(s, episodes=6, eval=None, checkpoint_every=0) for s in (0, 1, 2, 3)]
+    dirs = [tmp_path / s.run_id for s in specs]
+    seen = []
+
+    def progress(i, row):
+        seen.append((i, [store.is_done(d) for d in dirs]))
+
+    train_group(specs, dirs, progress=progress)
+    last_run, done_then = seen[-1]
+    assert not done_then[last_run]
+    assert any(done for j, done in enumerate(done_then) if j != last_run)
+    assert all(store.is_done(d) for d in dirs)
+
+
 def test_plan_groups_splits_for_the_workers(monkeypatch, tmp_path):
     from protocols import methods, runner
     from protocols.runner import PlannedRun
