@@ -30,6 +30,17 @@ def test_the_stage_1_table_is_rebuilt_from_the_committed_results():
     assert _block(DOC.read_text(), "sensitivity-early") == sensitivity.markdown(table)
 
 
+def test_the_stage_2_table_so_far_is_rebuilt_from_the_committed_results():
+    import protocols.sensitivity  # noqa: F401  (registers the variants)
+    from reports import sensitivity
+
+    store = ROOT / "reference-results" / "sensitivity-cartpole-avx2"
+    if not store.exists():
+        pytest.fail(f"{store.relative_to(ROOT)} is missing: docs/fidelity.md quotes it")
+    table = sensitivity.long_table(store)
+    assert _block(DOC.read_text(), "sensitivity-cartpole-avx2") == sensitivity.long_markdown(table)
+
+
 SNAKE_TABLES = {
     "paper-snake-runs": ("paper-snake", lambda p, s: p.runs_markdown(s)),
     "paper-snake-policies": ("paper-snake", lambda p, s: p.markdown(p.policy_table(s))),
