@@ -294,7 +294,12 @@ class _Progress:
         self.overall.update(1)
         if self.tty and self.steps_done:
             self.overall.set_postfix_str(self.eta().partition("; ")[2], refresh=False)
-        if self.tty:
+        planned = self.by_dir.get(run_dir)
+        if planned is not None and episode + 1 >= planned.spec.episodes:
+            # its last episode: a run of a group is written as it ends, while the group's work
+            # item (whose end reports every run of it) goes on
+            self.finished(run_dir)
+        elif self.tty:
             self._bar(run_dir, episode, score, w)
         elif self.enabled and time.monotonic() - self.last_line >= self.every_s:
             self._line()
@@ -354,10 +359,13 @@ class _Progress:
         return text
 
     def finished(self, run_dir: str, done: bool = True) -> None:
+        """Run ``run_dir`` ended (``done``: trained to its last episode); a run already counted
+        at its last episode is not counted again when its work item reports it."""
         bar = self.bars.pop(run_dir, None)
         if bar is not None:
             bar.close()
-        self.by_dir.pop(run_dir, None)
+        if self.by_dir.pop(run_dir, None) is None:
+            return
         self.runs_done += done
         self.overall.set_description(f"sweep ({self.runs_done}/{self.runs_total} runs done)")
         if self.enabled and not self.tty:

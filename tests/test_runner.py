@@ -497,6 +497,29 @@ def test_progress_off_a_terminal_is_plain_lines_with_the_sweep_eta():
     assert lines[-1].split("] ")[1].startswith("runs 2/3 done")
 
 
+def test_a_run_counts_as_done_at_its_last_episode_and_once():
+    """A group writes each run as it ends and reports them all when the group ends: the progress
+    counts a run done at its last episode, not again at the group's report, and a run's running
+    count drops then."""
+    import io
+    from types import SimpleNamespace
+
+    runs = [SimpleNamespace(run_dir=Path(f"/r{i}"), spec=SimpleNamespace(episodes=3),
+                            label=f"r{i}") for i in range(2)]  # fmt: skip
+    stream = io.StringIO()
+    prog = runner._Progress(runs, 0, enabled=True, stream=stream, every_s=1e9, tty=False)
+    for episode in range(3):
+        prog.episode("/r0", episode, 5.0, 0.5)
+    prog.episode("/r1", 0, 5.0, 0.5)
+    assert prog.runs_done == 1
+    prog._line()
+    assert "runs 1/2 done, 1 running" in stream.getvalue().splitlines()[-1]
+    prog.finished("/r0")  # the group's report
+    prog.finished("/r1", done=False)  # interrupted
+    assert prog.runs_done == 1
+    prog.close()
+
+
 def test_the_eta_also_says_how_long_if_every_episode_left_runs_to_its_step_limit(monkeypatch):
     """Learning runs' episodes grow (cart-pole: ~20 steps to 1,000), so the sweep's ETA at the
     episodes' lengths so far is too short; the line adds the time at the step limit."""
