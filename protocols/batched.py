@@ -130,13 +130,17 @@ def train_group(
             run_mod.save_checkpoint(outs[i], episode[i], batch.seed_state(pos), rows[i],
                                     eval_rows[i])  # fmt: skip
 
+    def ended(i: int) -> bool:
+        return diverged[i] or episode[i] >= specs[i].episodes
+
+    def eval_due(i: int) -> bool:
+        return (not diverged[i] and specs[i].eval is not None
+                and specs[i].eval.due(episode[i], specs[i].episodes))  # fmt: skip
+
     def left(i: int) -> None:
         """Run i left the training batch (its state is back in ``core``): a run that has ended
-        (its last episode, or diverged) with no evaluation due is written now, not when the
-        last run of its group ends."""
-        due = (not diverged[i] and specs[i].eval is not None
-               and specs[i].eval.due(episode[i], specs[i].episodes))  # fmt: skip
-        if (diverged[i] or episode[i] >= specs[i].episodes) and not due:
+        with no evaluation due is written now, not when the last run of its group ends."""
+        if ended(i) and not eval_due(i):
             finish(i)
 
     for i in range(n):
@@ -151,15 +155,14 @@ def train_group(
                      should_stop, checkpoint, left)  # fmt: skip
         interrupted = should_stop is not None and should_stop()
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
-        due = [i for i in active if not diverged[i] and specs[i].eval is not None
-               and specs[i].eval.due(episode[i], specs[i].episodes)]  # fmt: skip
+        due = [i for i in active if eval_due(i)]
         if due:
             _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes)
         for i in active:
             if finished[i]:
                 continue
             trained = episode[i]
-            if diverged[i] or trained >= specs[i].episodes:
+            if ended(i):
                 finish(i)
                 continue
             every = specs[i].checkpoint_every

@@ -5,10 +5,10 @@ seed. When every run left the batch at each checkpoint and waited there for the 
 checkpoint interval took as many batched steps as its longest run had in it; now a run writes its
 checkpoint and trains on (``protocols/batched.py``), so a group takes, per evaluation interval (the
 runs still gather to be evaluated together), as many batched steps as its longest run has there.
-For each group of committed runs (same protocol and method,
-up to 10 seeds, the episodes all of them have), this prints the batched steps both ways (exact,
-from ``episodes.parquet``) and the wall time both ways under a cost per batched step interpolated
-from ``COST_MS`` (the step is cheaper as runs finish and leave the batch).
+For each group of committed runs (same protocol and method, up to 10 seeds, the episodes all of
+them have), this prints the batched steps both ways (exact, from ``episodes.parquet``) and the
+wall time both ways under a cost per batched step interpolated from ``COST_MS`` (the step is
+cheaper as runs finish and leave the batch).
 
 Run: python tests/benchmarks/checkpoint_wait.py [reference-results/sensitivity-cartpole ...]
 """
