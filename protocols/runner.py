@@ -2,8 +2,8 @@
 
 :func:`expand` turns a protocol into run specs (tasks x methods x seeds); each run's directory is
 ``OUT/<protocol name>/<run id>`` where the id is the hash of the resolved run spec. :func:`run`
-skips runs already ``done``, resumes interrupted ones from their checkpoint, and runs the rest on a
-local process pool (one torch thread per worker) or on Ray. A run that raises is recorded in its
+skips runs already ``done``, resumes interrupted ones from their checkpoint (the work nearest to
+finished first: :func:`resumed_first`), and runs the rest on a local process pool (one torch thread per worker) or on Ray. A run that raises is recorded in its
 directory (``error.json``, with the traceback) and does not stop the sweep; a run that diverges is
 a result (``diverged = true`` on its last episode), not an error.
 
@@ -46,6 +46,7 @@ __all__ = [
     "expand",
     "plan_groups",
     "progress_line",
+    "resumed_first",
     "run",
     "status",
     "status_rows",
@@ -415,6 +416,30 @@ def _drain(events: Any, prog: _Progress) -> None:
             prog.episode(*payload)
 
 
+def saved_episodes(run_dir: Path) -> int:
+    """Training episodes a run has saved (its last checkpoint's, or its stop's): 0 if none."""
+    import pyarrow.parquet as pq
+
+    file = Path(run_dir) / store.EPISODES
+    return pq.ParquetFile(file).metadata.num_rows if file.exists() else 0
+
+
+def resumed_first(items: list[list[PlannedRun]]) -> list[list[PlannedRun]]:
+    """``items`` with the work nearest to finished first: by the share of its episodes already
+    saved, largest first, the protocol's order among equals. A resumed sweep then finishes what
+    an earlier session started (the runs whose results are closest) before starting new runs,
+    and an interrupted group does not wait behind groups that have not begun. The order changes
+    no run's numbers (a run's result does not depend on when, or beside what, it trains)."""
+
+    def share(item: list[PlannedRun]) -> float:
+        total = sum(p.spec.episodes for p in item)
+        return sum(min(saved_episodes(p.run_dir), p.spec.episodes) for p in item) / max(total, 1)
+
+    shares = [share(item) for item in items]
+    order = sorted(range(len(items)), key=lambda i: -shares[i])  # stable: protocol order on ties
+    return [items[i] for i in order]
+
+
 def run(
     planned: Iterable[PlannedRun],
     *,
@@ -440,7 +465,7 @@ def run(
     try:
         with stop_on_signals(notice) as stop:
             n_workers = workers or os.cpu_count() or 1
-            items = plan_groups(todo, n_workers, batch, group_size)
+            items = resumed_first(plan_groups(todo, n_workers, batch, group_size))
             if backend == "local":
                 results = _run_local(items, n_workers, prog, stop)
             elif backend == "ray":

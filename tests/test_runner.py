@@ -570,3 +570,28 @@ def test_work_that_reaches_a_worker_after_the_stop_does_not_start(tmp_path):
     outs = runner._execute_group(specs, dirs, stop=stop)
     assert [o["status"] for o in outs] == ["not started"] * 2
     assert not any(d.exists() for d in dirs)
+
+
+def test_a_resumed_sweep_runs_the_work_nearest_to_finished_first(tmp_path):
+    """Work items go out in order of the share of their episodes already saved (largest first),
+    the protocol's order among equals: a sweep stopped with a group half done finishes that group
+    before it starts groups that have not begun."""
+    protocol = spec.load(SMOKE)
+    planned = runner.expand(protocol, tmp_path)
+    items = runner.plan_groups(planned, workers=1, batch=False)
+    assert runner.resumed_first(items) == items  # nothing saved: the protocol's order
+
+    def save(p: runner.PlannedRun, episodes: int) -> None:
+        p.run_dir.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame({"episode": range(episodes), "score": 1.0}).to_parquet(
+            p.run_dir / store.EPISODES
+        )
+
+    last, middle = items[-1][0], items[len(items) // 2][0]
+    save(last, 1)
+    save(middle, protocol.episodes)  # all saved, not marked done: its eval or finish is left
+    order = runner.resumed_first(items)
+    assert [item[0] for item in order[:2]] == [middle, last]
+    assert [item for item in order[2:]] == [i for i in items if i[0] not in (middle, last)]
+    assert runner.saved_episodes(last.run_dir) == 1
+    assert runner.saved_episodes(tmp_path / "nowhere") == 0
