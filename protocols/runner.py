@@ -3,9 +3,10 @@
 :func:`expand` turns a protocol into run specs (tasks x methods x seeds); each run's directory is
 ``OUT/<protocol name>/<run id>`` where the id is the hash of the resolved run spec. :func:`run`
 skips runs already ``done``, resumes interrupted ones from their checkpoint (the work nearest to
-finished first: :func:`resumed_first`), and runs the rest on a local process pool (one torch thread per worker) or on Ray. A run that raises is recorded in its
-directory (``error.json``, with the traceback) and does not stop the sweep; a run that diverges is
-a result (``diverged = true`` on its last episode), not an error.
+finished first: :func:`resumed_first`), and runs the rest on a local process pool (one torch thread
+per worker) or on Ray. A run that raises is recorded in its directory (``error.json``, with the
+traceback) and does not stop the sweep; a run that diverges is a result (``diverged = true`` on its
+last episode), not an error.
 
 Batching (the default; ``batch=False`` / ``fffb run --no-batch`` turns it off): runs of a method
 with a seed-batched implementation (``protocols.methods.batchable``) that share everything but the
