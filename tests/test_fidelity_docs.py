@@ -1,97 +1,57 @@
-"""The tables of docs/fidelity.md are what the commands beside them compute from the committed
-results under reference-results/ (so a quoted number cannot drift from its data)."""
+"""The tables of docs/fidelity.md are what ``reports.docs`` computes from the committed results
+under reference-results/ (so a quoted number cannot drift from its data; ``python -m reports.docs``
+rewrites them after new runs are exported)."""
 
 from __future__ import annotations
 
-import re
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-DOC = ROOT / "docs" / "fidelity.md"
+from reports import docs
 
 
-def _block(text: str, name: str) -> str:
-    match = re.search(rf"<!-- table: {re.escape(name)} -->\n(.*?)<!-- end table -->", text, re.S)
-    assert match, f"docs/fidelity.md has no table block {name!r}"
-    return match.group(1).strip()
+def test_every_table_of_the_document_has_a_builder_and_every_builder_a_table():
+    assert set(docs.blocks_in(docs.DOC.read_text())) == set(docs.BLOCKS)
 
 
-def test_the_stage_1_table_is_rebuilt_from_the_committed_results():
+@pytest.mark.parametrize("name", sorted(docs.BLOCKS))
+def test_the_table_is_rebuilt_from_the_committed_results(name):
+    assert docs.blocks_in(docs.DOC.read_text())[name] == docs.build(name)
+
+
+def test_the_stage_1_table_holds_only_whole_variants():
     import protocols.sensitivity  # noqa: F401  (registers the variants)
     from reports import sensitivity
 
-    store = ROOT / "reference-results" / "sensitivity-early"
-    if not store.exists():
-        pytest.fail("reference-results/sensitivity-early is missing: docs/fidelity.md quotes it")
-    table = sensitivity.early_table(store)
-    assert len(table) >= 1 and (table["runs"] == 30).all()  # only whole variants are committed
-    assert _block(DOC.read_text(), "sensitivity-early") == sensitivity.markdown(table)
+    table = sensitivity.early_table(docs.ROOT / "reference-results" / "sensitivity-early")
+    assert len(table) >= 1 and (table["runs"] == 30).all()
 
 
-def test_the_stage_2_table_so_far_is_rebuilt_from_the_committed_results():
-    import protocols.sensitivity  # noqa: F401  (registers the variants)
-    from reports import sensitivity
-
-    store = ROOT / "reference-results" / "sensitivity-cartpole-avx2"
-    if not store.exists():
-        pytest.fail(f"{store.relative_to(ROOT)} is missing: docs/fidelity.md quotes it")
-    table = sensitivity.long_table(store)
-    assert _block(DOC.read_text(), "sensitivity-cartpole-avx2") == sensitivity.long_markdown(table)
-
-
-SNAKE_TABLES = {
-    "paper-snake-runs": ("paper-snake", lambda p, s: p.runs_markdown(s)),
-    "paper-snake-policies": ("paper-snake", lambda p, s: p.markdown(p.policy_table(s))),
-    "paper-snake-per-run": ("paper-snake", lambda p, s: p.per_run_markdown(s)),
-    "snake-drift-runs": ("snake-drift", lambda p, s: p.runs_markdown(s)),
-    "snake-drift-policies": ("snake-drift", lambda p, s: p.markdown(p.policy_table(s, "protocol"))),
-}
-
-
-@pytest.mark.parametrize("name", sorted(SNAKE_TABLES))
-def test_the_snake_tables_are_rebuilt_from_the_committed_results(name):
-    from reports import policies
+@pytest.mark.parametrize("protocol", ["paper-snake", "snake-drift"])
+def test_the_snake_tables_hold_every_seed_of_their_protocol_finished(protocol):
     from reports.data import load_section
 
-    protocol, build = SNAKE_TABLES[name]
-    store = ROOT / "reference-results" / protocol
-    if not store.exists():
-        pytest.fail(f"reference-results/{protocol} is missing: docs/fidelity.md quotes it")
-    section = load_section(store)
-    assert len(section.done) == 4  # the protocol's 4 seeds, all finished
-    assert _block(DOC.read_text(), name) == build(policies, section)
+    assert len(load_section(docs.ROOT / "reference-results" / protocol).done) == 4
 
 
-COLLAPSES = ROOT / "reference-results" / "collapses"
-STEP_TABLES = {
-    "collapse-fffb-seed7": ("sensitivity-cartpole-fffb-seed7-ep50-58", {}),
-    "late-collapse-traces-off-seed3": ("sensitivity-cartpole-fffb-traces-off-seed3-ep160-166",
-                                       {"obs": (0,)}),
-    "late-collapse-traces-off-seed3-bins": (
-        "sensitivity-cartpole-fffb-traces-off-seed3-ep160-166",
-        {"obs": (0,), "episodes": range(162, 163), "bins": 100},
-    ),
-    "late-collapse-traces-off-seed6": ("sensitivity-cartpole-fffb-traces-off-seed6-ep165-168",
-                                       {"obs": (0,)}),
-    "late-collapse-traces-off-seed8": ("sensitivity-cartpole-fffb-traces-off-seed8-ep164-167",
-                                       {"obs": (0,)}),
-    "late-collapse-traces-off-seed9": ("sensitivity-cartpole-fffb-traces-off-seed9-ep212-215",
-                                       {"obs": (0,)}),
-    "late-collapse-fffb-seed4": ("sensitivity-cartpole-fffb-seed4-ep239-243", {"obs": (0,)}),
-}  # fmt: skip
-
-
-@pytest.mark.parametrize("name", sorted(STEP_TABLES))
-def test_the_collapse_tables_are_rebuilt_from_the_committed_replay_logs(name):
-    import pandas as pd
-
-    from reports import steps
-
-    log, options = STEP_TABLES[name]
-    path = COLLAPSES / f"{log}.parquet"
-    if not path.exists():
-        pytest.fail(f"{path.relative_to(ROOT)} is missing: docs/fidelity.md quotes it")
-    table = steps.table(pd.read_parquet(path), **options)
-    assert _block(DOC.read_text(), name) == steps.markdown(table)
+def test_replace_block_rewrites_one_block_and_the_check_names_a_stale_one(tmp_path, capsys):
+    text = (
+        "a\n<!-- table: x -->\nold\n<!-- end table -->\n"
+        "b\n<!-- table: y -->\nkeep\n<!-- end table -->\n"
+    )
+    new = docs.replace_block(text, "x", "| new |")
+    assert docs.blocks_in(new) == {"x": "| new |", "y": "keep"}
+    assert new.startswith("a\n") and "\nb\n" in new
+    with pytest.raises(KeyError, match="0 blocks named 'z'"):
+        docs.replace_block(text, "z", "")
+    with pytest.raises(KeyError, match="known: "):
+        docs.build("z")
+    doc = tmp_path / "doc.md"
+    body = docs.build("sensitivity-early")
+    doc.write_text("<!-- table: sensitivity-early -->\nstale\n<!-- end table -->\n")
+    assert docs.main(["--check", "--doc", str(doc)]) == 1
+    assert "'sensitivity-early' differs" in capsys.readouterr().err
+    assert docs.main(["--doc", str(doc)]) == 0
+    assert docs.blocks_in(doc.read_text()) == {"sensitivity-early": body}
+    assert docs.main(["--check", "--doc", str(doc)]) == 0
+    doc.write_text("<!-- table: nobody -->\nx\n<!-- end table -->\n")
+    assert docs.main(["--check", "--doc", str(doc)]) == 1
