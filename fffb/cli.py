@@ -148,12 +148,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from protocols.interrupt import EXIT_INTERRUPTED, stop_on_signals
     from protocols.run import StaleRunError
-    from protocols.store import RunDirError
+    from protocols.store import RunDirError, check_run_dir, claim
 
     _check_writable(out, "--out")
     notice = "stopping: the run saves at the end of its current episode (Ctrl-C again aborts)"
     try:
-        with stop_on_signals(notice) as stop:
+        check_run_dir(out, spec.run_id)  # before the claim writes its lock file there
+        with claim([out]) as (_, busy), stop_on_signals(notice) as stop:
+            if busy:
+                raise UsageError(f"{out} is being trained by another process ({busy[out]}); "
+                                 "nothing was written: wait for it to end")  # fmt: skip
             result = train_run(spec, out, progress=progress, should_stop=stop)
     except (RunDirError, StaleRunError) as err:
         raise UsageError(str(err)) from None
@@ -205,9 +209,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_writable(Path(args.out), "--out")
     planned = runner.expand(protocol, Path(args.out))
     root = Path(args.out) / protocol.name
+    methods = protocol.methods
+    if args.methods is not None:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        unknown = [m for m in methods if m not in protocol.methods]
+        if unknown or not methods:
+            raise UsageError(
+                f"--methods {args.methods!r}: {', '.join(unknown) or 'no method'} not in "
+                f"{protocol.name}; its methods: {', '.join(protocol.methods)}"
+            )
+        planned = [p for p in planned if p.spec.method in methods]
     print(
         f"{protocol.name}: {len(planned)} runs ({len(protocol.tasks)} tasks x "
-        f"{len(protocol.methods)} methods x {len(protocol.seeds)} seeds, "
+        f"{len(methods)} methods x {len(protocol.seeds)} seeds, "
         f"{protocol.episodes} episodes) -> {root}"
     )
     store_protocol(protocol, root)  # first: a report of partial results knows the claims
@@ -229,6 +243,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{summary.failed}, diverged {summary.diverged}; wall {summary.wall_s:.1f} s, "
         f"sum of run times {summary.run_s:.1f} s"
     )
+    if summary.busy:
+        holders = sorted(set(summary.busy.values()))
+        print(
+            f"busy: {len(summary.busy)} runs are being trained by another process "
+            f"({'; '.join(holders[:3])}{'; ...' if len(holders) > 3 else ''}), left to it; "
+            "rerun this command after it ends to check that they finished"
+        )
     if summary.interrupted or summary.not_started:
         from protocols.interrupt import EXIT_INTERRUPTED
 
@@ -526,6 +547,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run seeds 0..N-1 instead of the protocol's (run ids do not change, so "
         "a larger count reuses the runs already done)",
+    )
+    p.add_argument(
+        "--methods",
+        default=None,
+        metavar="M[,M...]",
+        help="run only these of the protocol's methods (the store and its protocol.json stay "
+        "the whole protocol's; the other methods' runs are left as they are)",
     )
     p.add_argument(
         "--workers",

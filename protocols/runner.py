@@ -82,6 +82,8 @@ class Summary:
     interrupted: dict[str, int] = field(default_factory=dict)
     #: runs not started because a signal stopped the sweep first
     not_started: int = 0
+    #: runs left to the other process training them (``protocols.store.claim``): run dir -> who
+    busy: dict[str, str] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -117,9 +119,22 @@ def _execute(
     imports: tuple[str, ...] = (),
     stop: Any = None,
 ) -> dict[str, Any]:
-    """Worker body: train one run; report progress to ``events``; never raise."""
+    """Worker body: train one run; report progress to ``events``; never raise. A run another
+    process is training is left to it (status ``busy``), one finished since the sweep planned it
+    is not trained again (``skipped``)."""
     if stop is not None and stop.is_set():
         return _not_started([run_dir])[0]
+    with store.claim([run_dir]) as (claimed, busy):
+        if not claimed:
+            return _busy(busy)[0]
+        if store.is_done(run_dir):
+            return _skipped([run_dir])[0]
+        return _train_one(spec, run_dir, events, imports, stop)
+
+
+def _train_one(
+    spec: RunSpec, run_dir: Path, events: Any, imports: tuple[str, ...], stop: Any
+) -> dict[str, Any]:
     import torch
 
     from protocols.spec import import_plugins
@@ -158,6 +173,22 @@ def _not_started(run_dirs: list[Path]) -> list[dict[str, Any]]:
     return [{"run_dir": str(d), "status": "not started", "wall_s": 0.0} for d in run_dirs]
 
 
+def _ended(result: dict[str, Any]) -> bool:
+    """Whether a worker's report is of a run that has ended (done, failed, or found done)."""
+    return result["status"] not in ("interrupted", "not started", "busy")
+
+
+def _busy(busy: dict[Path, str]) -> list[dict[str, Any]]:
+    """The report of runs another process holds (:func:`protocols.store.claim`): left to it."""
+    return [{"run_dir": str(d), "status": "busy", "holder": who, "wall_s": 0.0}
+            for d, who in busy.items()]  # fmt: skip
+
+
+def _skipped(run_dirs: list[Path]) -> list[dict[str, Any]]:
+    """The report of runs another process finished after this sweep planned them."""
+    return [{"run_dir": str(d), "status": "skipped", "wall_s": 0.0} for d in run_dirs]
+
+
 def _outcome(result: Any, wall_s: float) -> dict[str, Any]:
     """A worker's report of one run's RunResult."""
     status = "done" if result.interrupted_at is None else "interrupted"
@@ -173,9 +204,25 @@ def _execute_group(
     stop: Any = None,
 ) -> list[dict[str, Any]]:
     """Worker body for a batch of runs (one group): train them together; never raise (a failure
-    is recorded in every run of the batch that is not done)."""
+    is recorded in every run of the batch that is not done). Runs another process is training are
+    left to it and runs finished since the sweep planned them are left out (as in
+    :func:`_execute`); the rest train as a smaller batch (a run's numbers do not depend on its
+    batch)."""
     if stop is not None and stop.is_set():
         return _not_started(run_dirs)
+    with store.claim(run_dirs) as (claimed, busy):
+        finished = [d for d in claimed if store.is_done(d)]
+        mine = [i for i, d in enumerate(run_dirs) if d in claimed and d not in finished]
+        out = _busy(busy) + _skipped(finished)
+        if mine:
+            out += _train_batch([specs[i] for i in mine], [run_dirs[i] for i in mine], events,
+                                imports, stop)  # fmt: skip
+        return out
+
+
+def _train_batch(
+    specs: list[RunSpec], run_dirs: list[Path], events: Any, imports: tuple[str, ...], stop: Any
+) -> list[dict[str, Any]]:
     import torch
 
     from protocols.batched import train_group
@@ -481,6 +528,10 @@ def run(
                 summary.interrupted[r["run_dir"]] = int(r["episode"])
             elif r["status"] == "not started":
                 summary.not_started += 1
+            elif r["status"] == "busy":
+                summary.busy[r["run_dir"]] = r["holder"]
+            elif r["status"] == "skipped":
+                summary.skipped += 1
             else:
                 summary.done += 1
                 summary.diverged += bool(r["diverged"])
@@ -603,8 +654,7 @@ def _run_local(
                     out = fut.result()
                     for result in out if isinstance(out, list) else [out]:
                         results.append(result)
-                        done = result["status"] not in ("interrupted", "not started")
-                        prog.finished(result["run_dir"], done)
+                        prog.finished(result["run_dir"], _ended(result))
         _drain(events, prog)
     return results
 
@@ -655,7 +705,7 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
                 out = ray.get(ref)
                 for result in out if isinstance(out, list) else [out]:
                     results.append(result)
-                    prog.finished(result["run_dir"])
+                    prog.finished(result["run_dir"], _ended(result))
         _drain_ray(events, prog)
         return results
     finally:

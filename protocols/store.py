@@ -1,14 +1,13 @@
 """The results store: one directory per protocol, one subdirectory per run.
 
 A run directory holds ``spec.json`` (the resolved run spec; the method's full configuration,
-defaults included, as ``config``; package versions, Python, platform, git commit and host (and
-Ray node) of the session that started it; and one ``resumed`` record of the same fields, with
-its start episode, per later session), ``episodes.parquet`` (one row per training episode),
-``evals.parquet`` (one row per evaluation episode, when the run evaluates), and finally
-``done``: a run without ``done`` is incomplete.
-Every write is atomic (a temporary file in the same directory, then ``os.replace``), so an
-interrupted run never leaves a half-written file behind. Reports read only this store, through
-:func:`load`.
+defaults included, as ``config``; package versions, Python, platform, git commit and host (and Ray
+node) of the session that started it; and one ``resumed`` record of the same fields, with its start
+episode, per later session), ``episodes.parquet`` (one row per training episode), ``evals.parquet``
+(one row per evaluation episode, when the run evaluates), and finally ``done``: a run without
+``done`` is incomplete. A process training a run holds its ``.lock`` (:func:`claim`). Every write
+is atomic (a temporary file in the same directory, then ``os.replace``), so an interrupted run
+never leaves a half-written file behind. Reports read only this store, through :func:`load`.
 """
 
 from __future__ import annotations
@@ -19,7 +18,8 @@ import os
 import platform
 import subprocess
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -34,12 +34,15 @@ __all__ = [
     "ERROR",
     "EVALS",
     "EVALS_EXTRA",
+    "LOCK",
     "POLICY",
     "PROTOCOL",
     "SPEC",
     "Results",
     "RunDirError",
     "atomic_write_bytes",
+    "check_run_dir",
+    "claim",
     "export_finished",
     "is_done",
     "iter_runs",
@@ -62,6 +65,7 @@ ERROR = "error.json"  # a run that raised: the error and its traceback (protocol
 POLICY = "policy.pt"  # a finished run's trained policy (protocols.policy)
 CHECKPOINT = "checkpoint.pt"  # an unfinished run's agent and rows so far (protocols.run)
 PROTOCOL = "protocol.json"  # a protocol directory's protocol, as run (fffb run)
+LOCK = ".lock"  # held (flock) by the process training the run: see claim()
 
 #: the distributions whose versions every spec records
 _PACKAGES = (
@@ -107,41 +111,91 @@ class RunDirError(ValueError):
     """A directory given for a run holds something else: another run, or files of no run."""
 
 
+def check_run_dir(run_dir: Path, run_id: str) -> None:
+    """Raise :class:`RunDirError`, touching nothing, unless ``run_dir`` is new, empty, or holds
+    the run ``run_id`` (its ``spec.json`` has that id): a directory of another run, or one with
+    files but no ``spec.json``, is never written into."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        return
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir} is a file, not a run directory")
+    spec_path = run_dir / SPEC
+    if spec_path.exists():
+        try:
+            held = json.loads(spec_path.read_text()).get("run_id")
+        except (OSError, ValueError) as err:
+            raise RunDirError(f"{run_dir} holds an unreadable {SPEC} ({err})") from None
+        if held != run_id:
+            raise RunDirError(
+                f"{run_dir} holds another run (run id {held}, this run's is {run_id}); "
+                "nothing was written: give an empty or new directory"
+            )
+        return
+    other = sorted(p.name for p in run_dir.iterdir()
+                   if not p.name.endswith(".tmp") and p.name != LOCK)  # fmt: skip
+    if other:
+        shown = ", ".join(other[:5]) + (", ..." if len(other) > 5 else "")
+        raise RunDirError(
+            f"{run_dir} is not empty and holds no run ({shown}); nothing was written: "
+            "give an empty or new directory"
+        )
+
+
 def prepare_run_dir(run_dir: Path, run_id: str | None = None) -> Path:
     """Create ``run_dir`` and remove the temporary files of writes that a killed process left
     behind (``atomic_write_bytes`` / ``write_parquet`` name them ``.<name>.*.tmp``); one process
-    writes a run at a time, so any such file found at start is stale.
-
-    With ``run_id``, raise :class:`RunDirError` (touching nothing) unless ``run_dir`` is new,
-    empty, or holds that run (its ``spec.json`` has that id): a directory of another run, or
-    one with files but no ``spec.json``, is never written into."""
+    writes a run at a time (the one holding its :func:`claim`), so any such file found at start
+    is stale. With ``run_id``, first :func:`check_run_dir`."""
     run_dir = Path(run_dir)
-    if run_id is not None and run_dir.exists():
-        if not run_dir.is_dir():
-            raise RunDirError(f"{run_dir} is a file, not a run directory")
-        spec_path = run_dir / SPEC
-        if spec_path.exists():
-            try:
-                held = json.loads(spec_path.read_text()).get("run_id")
-            except (OSError, ValueError) as err:
-                raise RunDirError(f"{run_dir} holds an unreadable {SPEC} ({err})") from None
-            if held != run_id:
-                raise RunDirError(
-                    f"{run_dir} holds another run (run id {held}, this run's is {run_id}); "
-                    "nothing was written: give an empty or new directory"
-                )
-        else:
-            other = sorted(p.name for p in run_dir.iterdir() if not p.name.endswith(".tmp"))
-            if other:
-                shown = ", ".join(other[:5]) + (", ..." if len(other) > 5 else "")
-                raise RunDirError(
-                    f"{run_dir} is not empty and holds no run ({shown}); nothing was written: "
-                    "give an empty or new directory"
-                )
+    if run_id is not None:
+        check_run_dir(run_dir, run_id)
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in run_dir.glob(".*.tmp"):
         stale.unlink(missing_ok=True)
     return run_dir
+
+
+@contextmanager
+def claim(run_dirs: Iterable[Path]) -> Iterator[tuple[list[Path], dict[Path, str]]]:
+    """Claim runs for this process to train: yields ``(claimed, busy)``, the runs now this
+    process's and, for each run another process is training, who holds it (its pid and host, as
+    that process wrote them). A claim is an exclusive ``flock`` on the run's ``.lock`` file, held
+    until the block ends or the process dies (however it dies: the kernel releases it), so two
+    sweeps over one store, or a sweep and ``fffb train``, never train the same run at once; on a
+    shared filesystem this holds across machines where it supports ``flock``. Without ``fcntl``
+    (not POSIX) every run is claimed unchecked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield list(run_dirs), {}
+        return
+    import socket
+
+    claimed: list[Path] = []
+    busy: dict[Path, str] = {}
+    files = []
+    try:
+        for run_dir in map(Path, run_dirs):
+            run_dir.mkdir(parents=True, exist_ok=True)
+            f = open(run_dir / LOCK, "a+")  # held open: the claim lasts as long
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                busy[run_dir] = f.read().strip() or "another process"
+                f.close()
+                continue
+            f.seek(0)
+            f.truncate()
+            f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+            f.flush()
+            files.append(f)
+            claimed.append(run_dir)
+        yield claimed, busy
+    finally:
+        for f in files:
+            f.close()  # releases the lock; the file stays (an unlocked file claims nothing)
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -595,3 +595,97 @@ def test_a_resumed_sweep_runs_the_work_nearest_to_finished_first(tmp_path):
     assert [item for item in order[2:]] == [i for i in items if i[0] not in (middle, last)]
     assert runner.saved_episodes(last.run_dir) == 1
     assert runner.saved_episodes(tmp_path / "nowhere") == 0
+
+
+# ------------------------------------------------------- one run, one process at a time
+HOLD = """
+import sys, time
+from pathlib import Path
+from protocols import store
+with store.claim([Path(p) for p in sys.argv[1:]]) as (claimed, busy):
+    print(len(claimed), len(busy), flush=True)
+    time.sleep(600)
+"""
+
+
+def _hold(*run_dirs: Path) -> subprocess.Popen:
+    """Another process that claims ``run_dirs`` (as a second sweep's worker would) and waits."""
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, *map(str, run_dirs)], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert holder.stdout.readline().split() == [str(len(run_dirs)), "0"]
+    return holder
+
+
+def test_a_claim_is_exclusive_and_ends_with_its_holder_however_it_ends(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    holder = _hold(a)
+    try:
+        with store.claim([a, b]) as (claimed, busy):
+            assert claimed == [b] and list(busy) == [a]
+            assert busy[a] == f"pid {holder.pid} on {os.uname().nodename}"
+    finally:
+        holder.kill()  # SIGKILL: no cleanup runs; the kernel drops the lock
+        holder.wait()
+    with store.claim([a, b]) as (claimed, busy):
+        assert claimed == [a, b] and busy == {}
+        with store.claim([a]) as (again, busy_again):  # a second claim in this process: refused
+            assert again == [] and list(busy_again) == [a]
+
+
+@pytest.mark.parametrize("batch", [False, True], ids=["single", "batched"])
+def test_a_second_sweep_leaves_a_run_another_process_trains_to_it(tmp_path, batch):
+    """Two sweeps over one store never train the same run: a run another process holds is left
+    to it (reported busy, not done, nothing written), the rest train (as a smaller batch); once
+    the holder ends, the same sweep trains it."""
+    protocol = spec.load(SMOKE)
+    planned = runner.expand(protocol, tmp_path)
+    held = planned[1]
+    holder = _hold(held.run_dir)
+    try:
+        summary = runner.run(planned, workers=1, progress=False, batch=batch)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert summary.ok and summary.done == len(planned) - 1
+    assert list(summary.busy) == [str(held.run_dir)]
+    assert sorted(p.name for p in held.run_dir.iterdir()) == [store.LOCK]
+    summary = runner.run(planned, workers=1, progress=False, batch=batch)
+    assert (summary.done, summary.skipped, summary.busy) == (1, len(planned) - 1, {})
+    check_store(tmp_path / protocol.name, protocol)
+
+
+def test_a_run_finished_by_another_sweep_after_this_one_planned_it_is_not_trained_again(tmp_path):
+    protocol = spec.load(SMOKE)
+    p = runner.expand(protocol, tmp_path)[0]
+    train_run(p.spec, p.run_dir)
+    before = (p.run_dir / store.EPISODES).read_bytes()
+    assert runner._execute(p.spec, p.run_dir)["status"] == "skipped"
+    out = runner._execute_group([p.spec], [p.run_dir])
+    assert [r["status"] for r in out] == ["skipped"]
+    assert (p.run_dir / store.EPISODES).read_bytes() == before
+
+
+def test_train_leaves_a_run_another_process_trains_alone(tmp_path):
+    run = tmp_path / "run"
+    holder = _hold(run)
+    try:
+        out = fffb("train", "--task", "cartpole-bullet", "--episodes", "1", "--out", str(run))
+    finally:
+        holder.kill()
+        holder.wait()
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"being trained by another process (pid {holder.pid} on" in out.stderr
+    assert sorted(p.name for p in run.iterdir()) == [store.LOCK]
+
+
+def test_run_of_some_methods_of_a_protocol(tmp_path):
+    out = fffb("run", str(SMOKE), "--out", str(tmp_path), "--methods", "fffb-sum", "--quiet")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "smoke: 2 runs (1 tasks x 1 methods x 2 seeds" in out.stdout
+    results = store.load(tmp_path / "smoke")
+    assert sorted(results.runs["method"]) == ["fffb-sum", "fffb-sum"]
+    saved = json.loads((tmp_path / "smoke" / store.PROTOCOL).read_text())
+    assert saved["protocol"]["methods"] == ["fffb", "fffb-sum"]  # the whole protocol's
+    bad = fffb("run", str(SMOKE), "--out", str(tmp_path), "--methods", "fffb-sum,lstm")
+    assert bad.returncode == 2
+    assert "--methods 'fffb-sum,lstm': lstm not in smoke; its methods: fffb, fffb-sum" in bad.stderr
