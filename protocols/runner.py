@@ -261,22 +261,32 @@ def _train_batch(
 def plan_groups(
     todo: list[PlannedRun], workers: int, batch: bool = True, group_size: int | None = None
 ) -> list[list[PlannedRun]]:
-    """Work items: batches of runs that can share a batch, else single runs (see module doc)."""
+    """Work items: batches of runs that can share a batch, else single runs (see module doc), in
+    the order of their first run in ``todo`` (the protocol's: methods listed first go first)."""
     from protocols import methods
     from protocols.batched import group_key
 
     size = group_size or GROUP_SIZE
     groups: dict[tuple, list[PlannedRun]] = {}
-    items: list[list[PlannedRun]] = []
+    slots: list[tuple | _Item] = []  # a group's key where its first run is, or a single run
     for p in todo:
         if batch and methods.batchable(p.spec.method):
-            groups.setdefault((group_key(p.spec), p.imports), []).append(p)
+            key = (group_key(p.spec), p.imports)
+            if key not in groups:
+                slots.append(key)
+            groups.setdefault(key, []).append(p)
         else:
-            items.append(_Item([p]))
+            slots.append(_Item([p]))
     batched = sum(len(g) for g in groups.values())
-    for group in groups.values():
+    singles = len(slots) - len(groups)
+    items: list[list[PlannedRun]] = []
+    for slot in slots:
+        if isinstance(slot, _Item):
+            items.append(slot)
+            continue
+        group = groups[slot]
         # at least ceil(len / size) chunks; with few groups, enough chunks to use every worker
-        share = max(1, round(workers * len(group) / max(batched + len(items), 1)))
+        share = max(1, round(workers * len(group) / max(batched + singles, 1)))
         chunks = min(len(group), max(math.ceil(len(group) / size), share))
         bounds = np.linspace(0, len(group), chunks + 1).round().astype(int)
         for a, b in itertools.pairwise(bounds.tolist()):

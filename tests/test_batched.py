@@ -453,6 +453,11 @@ def test_plan_groups_splits_for_the_workers(monkeypatch, tmp_path):
     assert [len(i) for i in singles] == [1, 1, 1]
     assert all(p.spec.method == "fffb-sum" for i in singles for p in i)
     assert sum(len(i) for i in items if i.batched) == 4
+    # items keep the order of their first run (the protocol's): here a baseline goes first
+    items = runner.plan_groups(planned("fffb-sum", range(10, 12)) + mixed, workers=1)
+    assert [(i.batched, i[0].spec.method) for i in items] == [
+        (False, "fffb-sum"), (False, "fffb-sum"), (True, "fffb"), *[(False, "fffb-sum")] * 3,
+    ]  # fmt: skip
 
 
 def test_runner_batched_and_unbatched_write_the_same_store(tmp_path):
