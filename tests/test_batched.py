@@ -526,3 +526,29 @@ def test_a_batched_step_warns_nothing_and_leaves_the_warning_filters_alone():
             core.observe(obs, action, np.ones(3), nxt, np.zeros(3, bool), np.zeros(3, bool))
             obs = nxt
     assert warnings.filters == before
+
+
+def test_evaluations_do_not_change_what_a_run_trains(tmp_path):
+    """A run evaluated along the way (policies under failures, every few episodes) trains exactly
+    as the same seed unevaluated, alone and in a group: evaluation draws from its own generators
+    and environments and leaves the learner's state as it found it. So the training curves of
+    two protocols that differ only in their evaluations are one computation (e.g. the
+    sensitivity study's `fffb` seeds and the ablation table's)."""
+    from protocols.batched import train_group
+    from protocols.train import train_run
+
+    evaluated = [_spec(s, episodes=7) for s in (0, 1)]
+    plain = [_spec(s, episodes=7, eval=None) for s in (0, 1)]
+    assert evaluated[0].run_id != plain[0].run_id
+    train_group(evaluated, [tmp_path / "ge" / s.run_id for s in evaluated])
+    train_group(plain, [tmp_path / "gp" / s.run_id for s in plain])
+    train_run(evaluated[1], tmp_path / "se")
+    train_run(plain[1], tmp_path / "sp")
+    import pandas as pd
+
+    pairs = [(tmp_path / "ge" / e.run_id, tmp_path / "gp" / p.run_id)
+             for e, p in zip(evaluated, plain, strict=True)]  # fmt: skip
+    for a, b in [*pairs, (tmp_path / "se", tmp_path / "sp")]:
+        (ea, va), (eb, vb) = _frames(a), _frames(b)
+        assert va is not None and len(va) and vb is None
+        pd.testing.assert_frame_equal(ea, eb)
