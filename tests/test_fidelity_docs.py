@@ -55,3 +55,16 @@ def test_replace_block_rewrites_one_block_and_the_check_names_a_stale_one(tmp_pa
     assert docs.main(["--check", "--doc", str(doc)]) == 0
     doc.write_text("<!-- table: nobody -->\nx\n<!-- end table -->\n")
     assert docs.main(["--check", "--doc", str(doc)]) == 1
+
+
+def test_the_ablation_tables_fffb_seeds_are_paper_cartpoles():
+    """docs/fidelity.md: the ablation table's fffb runs are paper-cartpole's seeds 0-9."""
+    from protocols import runner, spec
+
+    def ids(name: str) -> dict[int, str]:
+        planned = runner.expand(spec.load(docs.ROOT / "protocols" / f"{name}.toml"), docs.ROOT)
+        return {p.spec.seed: p.spec.run_id for p in planned if p.spec.method == "fffb"}
+
+    ablations, paper = ids("ablations"), ids("paper-cartpole")
+    assert sorted(ablations) == list(range(10))
+    assert all(paper[seed] == run_id for seed, run_id in ablations.items())
