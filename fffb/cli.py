@@ -295,7 +295,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             f"{root} holds no runs (no spec.json below it): give a results store, e.g. the "
             "--out of fffb run followed by the protocol's name (results/smoke)"
         )
-    counts = {k: sum(r["status"] == k for r in rows) for k in ("done", "incomplete", "failed")}
+    kinds = ("done", "running", "incomplete", "failed")
+    counts = {k: sum(r["status"] == k for r in rows) for k in kinds}
     print(f"{root}: {len(rows)} runs: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
     table = [[r["status"], r["task"], r["method"], str(r["seed"]), r["episodes"],
               "-" if r["score"] is None else f"{r['score']:.1f}"] for r in rows]  # fmt: skip
@@ -304,6 +305,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     print(_table(table, ["status", "task", "method", "seed", "episodes", f"score ({last})"]))
     for run_dir in runner.status(root)["failed"]:
         print(f"  failed: {run_dir} (see {run_dir / store.ERROR})")
+    holders = sorted({r["holder"] for r in rows if r["status"] == "running"})
+    if holders:
+        print(f"  running: trained now by {'; '.join(holders)} (episodes as of the last save)")
     return 0
 
 

@@ -731,20 +731,25 @@ def _drain_ray(events: Any, prog: _Progress) -> None:
 
 
 def status_rows(results_dir: Path) -> list[dict[str, Any]]:
-    """One row per run below ``results_dir``, from its store files only: status, task, method,
-    seed, episodes saved of the run's total, and the mean score of the last ones saved (the
-    task's success window: the final score of a finished run)."""
+    """One row per run below ``results_dir``, from its store files only: status (done, failed,
+    running: incomplete and being trained by a process on this machine, ``holder`` says which;
+    else incomplete), task, method, seed, episodes saved of the run's total, and the mean score
+    of the last ones saved (the task's success window: the final score of a finished run)."""
     import tasks
 
     rows = []
-    for run_dir in store.iter_runs(results_dir):
+    run_dirs = list(store.iter_runs(results_dir))
+    running = store.holders(run_dirs)
+    for run_dir in run_dirs:
         run, scores = _saved(run_dir)
         try:
             window = tasks.get(run.get("task")).success.window
         except KeyError:
             window = 30
+        status = store.run_status(run_dir)
         rows.append({
-            "status": store.run_status(run_dir), "task": run.get("task"),
+            "status": "running" if status == "incomplete" and run_dir in running else status,
+            "holder": running.get(run_dir), "task": run.get("task"),
             "method": run.get("method"), "seed": run.get("seed"),
             "episodes": f"{0 if scores is None else len(scores)}/{run.get('episodes')}",
             "score": None if scores is None or not len(scores) else

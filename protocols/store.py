@@ -44,6 +44,7 @@ __all__ = [
     "check_run_dir",
     "claim",
     "export_finished",
+    "holders",
     "is_done",
     "iter_runs",
     "load",
@@ -196,6 +197,32 @@ def claim(run_dirs: Iterable[Path]) -> Iterator[tuple[list[Path], dict[Path, str
     finally:
         for f in files:
             f.close()  # releases the lock; the file stays (an unlocked file claims nothing)
+
+
+def holders(run_dirs: Iterable[Path]) -> dict[Path, str]:
+    """The runs of ``run_dirs`` that a process on this machine is training now (holds their
+    :func:`claim`), each with who holds it; read from ``/proc/locks`` (Linux), so it takes no lock
+    and never gets in a claim's way. Runs trained on other machines of a shared filesystem, and
+    every run where ``/proc/locks`` is missing, are not found."""
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return {}
+    held = set()
+    for line in lines:
+        parts = line.split()
+        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[0] != "->":
+            major, minor, inode = parts[5].split(":")
+            held.add((int(major, 16), int(minor, 16), int(inode)))
+    out = {}
+    for run_dir in map(Path, run_dirs):
+        try:
+            st = (run_dir / LOCK).stat()
+        except OSError:
+            continue
+        if (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino) in held:
+            out[run_dir] = (run_dir / LOCK).read_text().strip() or "another process"
+    return out
 
 
 def write_json(path: Path, obj: Any) -> None:

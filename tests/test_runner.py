@@ -452,9 +452,20 @@ def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
     assert runner.progress_line(run_dir) == line
     out = fffb("status", str(tmp_path / "p"))
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "1 runs: 0 done, 1 incomplete, 0 failed" in out.stdout
+    assert "1 runs: 0 done, 0 running, 1 incomplete, 0 failed" in out.stdout
     row = next(ln for ln in out.stdout.splitlines() if ln.startswith("incomplete"))
     assert row.split() == ["incomplete", "cartpole-bullet", "lstm", "2", "50/300", "100.0"]
+    holder = _hold(run_dir)  # now a process on this machine trains it
+    try:
+        out = fffb("status", str(tmp_path / "p"))
+    finally:
+        holder.kill()
+        holder.wait()
+    assert "1 runs: 0 done, 1 running, 0 incomplete, 0 failed" in out.stdout, out.stdout
+    assert f"running: trained now by pid {holder.pid} on" in out.stdout
+    row = next(ln for ln in out.stdout.splitlines() if ln.startswith("running"))
+    assert row.split()[3:] == ["2", "50/300", "100.0"]
+    assert runner.status_rows(tmp_path / "p")[0]["status"] == "incomplete"  # the holder ended
 
 
 def test_progress_bar_of_a_resumed_run_counts_only_this_sessions_episodes():
