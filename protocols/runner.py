@@ -417,14 +417,22 @@ class _Progress:
             text += "step limit"
         return text
 
-    def finished(self, run_dir: str, done: bool = True) -> None:
+    def finished(self, run_dir: str, done: bool = True, left_to_other: bool = False) -> None:
         """Run ``run_dir`` ended (``done``: trained to its last episode); a run already counted
-        at its last episode is not counted again when its work item reports it."""
+        at its last episode is not counted again when its work item reports it. A run
+        ``left_to_other`` (another process trains it) leaves the sweep's totals, so that its
+        rate and ETA are of the work this sweep still does."""
         bar = self.bars.pop(run_dir, None)
         if bar is not None:
             bar.close()
-        if self.by_dir.pop(run_dir, None) is None:
+        planned = self.by_dir.pop(run_dir, None)
+        if planned is None:
             return
+        if left_to_other and run_dir not in self.seen:
+            self.runs_total -= 1
+            self.episodes_total -= planned.spec.episodes
+            self.limit_left -= planned.spec.episodes * (self.limits.get(run_dir) or 0)
+            self.overall.total = self.episodes_total
         self.runs_done += done
         self.overall.set_description(f"sweep ({self.runs_done}/{self.runs_total} runs done)")
         if self.enabled and not self.tty:
@@ -664,7 +672,7 @@ def _run_local(
                     out = fut.result()
                     for result in out if isinstance(out, list) else [out]:
                         results.append(result)
-                        prog.finished(result["run_dir"], _ended(result))
+                        prog.finished(result["run_dir"], _ended(result), result["status"] == "busy")
         _drain(events, prog)
     return results
 
@@ -715,7 +723,7 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
                 out = ray.get(ref)
                 for result in out if isinstance(out, list) else [out]:
                     results.append(result)
-                    prog.finished(result["run_dir"], _ended(result))
+                    prog.finished(result["run_dir"], _ended(result), result["status"] == "busy")
         _drain_ray(events, prog)
         return results
     finally:

@@ -700,3 +700,21 @@ def test_run_of_some_methods_of_a_protocol(tmp_path):
     bad = fffb("run", str(SMOKE), "--out", str(tmp_path), "--methods", "fffb-sum,lstm")
     assert bad.returncode == 2
     assert "--methods 'fffb-sum,lstm': lstm not in smoke; its methods: fffb, fffb-sum" in bad.stderr
+
+
+def test_runs_left_to_another_process_leave_the_sweeps_totals():
+    import io
+    from types import SimpleNamespace
+
+    runs = [SimpleNamespace(run_dir=Path(f"/r{i}"), spec=SimpleNamespace(episodes=3, task=None),
+                            label=f"r{i}") for i in range(3)]  # fmt: skip
+    stream = io.StringIO()
+    prog = runner._Progress(runs, 0, enabled=True, stream=stream, every_s=1e9, tty=False)
+    assert (prog.runs_total, prog.episodes_total) == (3, 9)
+    prog.finished("/r2", done=False, left_to_other=True)
+    assert (prog.runs_total, prog.episodes_total, prog.runs_done) == (2, 6, 0)
+    prog.episode("/r0", 0, 5.0, 0.5)
+    prog._line()
+    assert "runs 0/2 done" in stream.getvalue().splitlines()[-1]
+    assert "episodes 1/6 of this sweep" in stream.getvalue().splitlines()[-1]
+    prog.close()
