@@ -297,6 +297,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         )
     kinds = ("done", "running", "incomplete", "failed")
     counts = {k: sum(r["status"] == k for r in rows) for k in kinds}
+    if not counts["running"]:
+        del counts["running"]  # shown only when a process on this machine trains one
     print(f"{root}: {len(rows)} runs: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
     table = [[r["status"], r["task"], r["method"], str(r["seed"]), r["episodes"],
               "-" if r["score"] is None else f"{r['score']:.1f}"] for r in rows]  # fmt: skip

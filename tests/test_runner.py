@@ -452,7 +452,7 @@ def test_status_shows_how_far_an_incomplete_run_has_come(tmp_path):
     assert runner.progress_line(run_dir) == line
     out = fffb("status", str(tmp_path / "p"))
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "1 runs: 0 done, 0 running, 1 incomplete, 0 failed" in out.stdout
+    assert "1 runs: 0 done, 1 incomplete, 0 failed" in out.stdout
     row = next(ln for ln in out.stdout.splitlines() if ln.startswith("incomplete"))
     assert row.split() == ["incomplete", "cartpole-bullet", "lstm", "2", "50/300", "100.0"]
     holder = _hold(run_dir)  # now a process on this machine trains it
