@@ -211,7 +211,7 @@ def holders(run_dirs: Iterable[Path]) -> dict[Path, str]:
     held = set()
     for line in lines:
         parts = line.split()
-        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[0] != "->":
+        if len(parts) >= 6 and parts[1] == "FLOCK":  # a waiter's line has "->" there
             major, minor, inode = parts[5].split(":")
             held.add((int(major, 16), int(minor, 16), int(inode)))
     out = {}
