@@ -438,6 +438,10 @@ class _Progress:
         if self.enabled and not self.tty:
             self._line()
 
+    def reported(self, result: dict[str, Any]) -> None:
+        """A worker's report of how one of its runs ended (``_execute``, ``_execute_group``)."""
+        self.finished(result["run_dir"], _ended(result), left_to_other=result["status"] == "busy")
+
     def close(self) -> None:
         for bar in self.bars.values():
             bar.close()
@@ -672,7 +676,7 @@ def _run_local(
                     out = fut.result()
                     for result in out if isinstance(out, list) else [out]:
                         results.append(result)
-                        prog.finished(result["run_dir"], _ended(result), result["status"] == "busy")
+                        prog.reported(result)
         _drain(events, prog)
     return results
 
@@ -723,7 +727,7 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
                 out = ray.get(ref)
                 for result in out if isinstance(out, list) else [out]:
                     results.append(result)
-                    prog.finished(result["run_dir"], _ended(result), result["status"] == "busy")
+                    prog.reported(result)
         _drain_ray(events, prog)
         return results
     finally:

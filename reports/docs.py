@@ -25,11 +25,12 @@ DOC = ROOT / "docs" / "fidelity.md"
 _BLOCK = re.compile(r"(<!-- table: (?P<name>[^ ]+) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
 
 
-def _results(root: Path, protocol: str) -> Path:
-    store = root / "reference-results" / protocol
-    if not store.exists():
-        raise FileNotFoundError(f"{store} is missing: docs/fidelity.md quotes it")
-    return store
+def _results(root: Path, name: str) -> Path:
+    """``reference-results/NAME`` below ``root``, which must exist (the document quotes it)."""
+    path = root / "reference-results" / name
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: docs/fidelity.md quotes it")
+    return path
 
 
 def _sensitivity(protocol: str, long: bool) -> Callable[[Path], str]:
@@ -65,9 +66,7 @@ def _steps(log: str, **options) -> Callable[[Path], str]:
     def build(root: Path) -> str:
         from reports import steps
 
-        path = root / "reference-results" / "collapses" / f"{log}.parquet"
-        if not path.exists():
-            raise FileNotFoundError(f"{path} is missing: docs/fidelity.md quotes it")
+        path = _results(root, f"collapses/{log}.parquet")
         return steps.markdown(steps.table(pd.read_parquet(path), **options))
 
     return build
