@@ -154,9 +154,20 @@ def graft(
     states: list[Path] = (),
     progress=None,
 ) -> dict[str, Any]:
-    """The graft of the module docstring; returns what it recorded (``grafted_from``)."""
+    """The graft of the module docstring; returns what it recorded (``grafted_from``, with the
+    destination's directory). The destination is claimed (:func:`protocols.store.claim`) from
+    the first read to the last write, so no sweep trains it meanwhile."""
     source_run = Path(source_run)
     dest = find_dest(source_run, dest)
+    with store.claim([dest]) as (_, busy):
+        if busy:
+            raise GraftError(f"{dest} is being trained by another process ({busy[dest]}): "
+                             "stop it first")  # fmt: skip
+        record = _graft(source_run, dest, checkpoint, states, progress)
+    return {**record, "dest": str(dest)}
+
+
+def _graft(source_run: Path, dest: Path, checkpoint, states, progress) -> dict[str, Any]:
     src, dst = _record(source_run), _record(dest)
     spec = RunSpec(**dst["run"])
     if not methods.batchable(spec.method):
@@ -236,19 +247,13 @@ def graft(
         "evaluated": evaluated,
         "own_episodes": len(own_rows),
     }
-    with store.claim([dest]) as (_, busy):
-        if busy:
-            raise GraftError(f"{dest} is being trained by another process ({busy[dest]}): "
-                             "stop it first")  # fmt: skip
-        run_mod.save_checkpoint(dest, base.episode, base.agent, base.rows, eval_rows)
-        spec_file = _record(dest)
-        session = {"config": resolved.config, "computation": resolved.computation,
-                   **store.provenance()}  # fmt: skip
-        spec_file.setdefault("resumed", []).append(
-            {"episode": base.episode, **session, "grafted_from": record}
-        )
-        store.write_json(dest / store.SPEC, spec_file)
-    return {**record, "dest": str(dest)}
+    run_mod.save_checkpoint(dest, base.episode, base.agent, base.rows, eval_rows)
+    session = {"config": resolved.config, "computation": resolved.computation,
+               **store.provenance()}  # fmt: skip
+    dst.setdefault("resumed", []).append({"episode": base.episode, **session,
+                                          "grafted_from": record})  # fmt: skip
+    store.write_json(dest / store.SPEC, dst)
+    return record
 
 
 def main(argv: list[str] | None = None) -> int:
