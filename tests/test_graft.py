@@ -102,6 +102,11 @@ def test_graft_refuses_what_is_not_one_training_run(tmp_path, source):
     with pytest.raises(GraftError, match="not a state of the source run"):
         graft(src_dir, dest, checkpoint=archive / "6.pt", states=[fake, archive / "6.pt"])
     assert not (dest / store.CHECKPOINT).exists()  # nothing written by a refusal
+    # a destination another process trains
+    with store.claim([dest]) as (claimed, _):
+        assert claimed == [dest]
+        with pytest.raises(GraftError, match="being trained by another process"):
+            graft(src_dir, dest, checkpoint=archive / "6.pt", states=[archive / "3.pt"])
 
 
 def test_graft_checks_the_destinations_own_work(tmp_path, source):
