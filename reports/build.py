@@ -431,6 +431,14 @@ def resumed_line(specs: list[dict]) -> str | None:
             + ", ".join(f"{names[k]} in {n}" for k, n in sorted(changed.items()))
             + "**)"
         )
+    grafted = [(sp, r) for sp, r in records if "grafted_from" in r]
+    if grafted:
+        at = sorted({int(r["episode"]) for _, r in grafted})
+        line += (
+            f"; {len(grafted)} of the resumptions continued an identically trained run of another "
+            f"store (`protocols.graft`, at episode {', '.join(map(str, at))}: the episodes before "
+            "are that run's, the evaluations up to there computed from its saved states)"
+        )
     return line + "."
 
 

@@ -479,7 +479,12 @@ def test_resumed_runs_are_named_in_the_provenance():
     line = resumed_line([same, moved, first])
     assert "2 runs (2 resumptions, at episode 150-175)" in line
     assert "`abc` (1); `def` (1)" in line and "first session: git commit in 1**" in line
-    # a session recording what the first did not (the configuration, new in a697a83) is no change
+    grafted = {**first, "resumed": [{"episode": 275, **first, "grafted_from": {"run_id": "x"}},
+                                    {"episode": 275, **first}]}  # fmt: skip
+    line = resumed_line([grafted, same])
+    assert "3 resumptions" in line and "1 of the resumptions continued an identically" in line
+    assert "at episode 275:" in line
+    # a session recording what the first did not (older stores lack the configuration) is no change
     assert "changed" not in resumed_line(
         [{**first, "resumed": [{"episode": 9, **first, "config": {}}]}]
     )
