@@ -68,3 +68,38 @@ def test_the_ablation_tables_fffb_seeds_are_paper_cartpoles():
     ablations, paper = ids("ablations"), ids("paper-cartpole")
     assert sorted(ablations) == list(range(10))
     assert all(paper[seed] == run_id for seed, run_id in ablations.items())
+
+
+def test_the_ablation_tables_grafted_runs_train_their_own_episodes_as_stage_2_did():
+    """docs/fidelity.md: the ablation table's fffb runs continue stage 2's (``protocols.graft``)
+    and train their last episodes themselves; stage 2 trained them too, and the two must agree
+    row for row (every column but the wall time), over every committed pair."""
+    import json
+
+    import pandas as pd
+
+    root = docs.ROOT / "reference-results"
+
+    def fffb_runs(name: str) -> dict[int, tuple]:
+        out = {}
+        for d in sorted((root / name).glob("*/spec.json")):
+            record = json.loads(d.read_text())
+            if record["run"]["method"] == "fffb" and not record["run"]["overrides"]:
+                out[record["run"]["seed"]] = (d.parent, record)
+        return out
+
+    stage2 = fffb_runs("sensitivity-cartpole-avx2")
+    pairs = [
+        (run, record, stage2[seed][0])
+        for seed, (run, record) in fffb_runs("ablations").items()
+        if seed in stage2 and any("grafted_from" in r for r in record.get("resumed", []))
+    ]
+    if not pairs:
+        pytest.skip("no grafted ablation run and its stage 2 run are committed yet")
+    for run, record, source in pairs:
+        graft = next(r for r in record["resumed"] if "grafted_from" in r)
+        assert graft["grafted_from"]["run_id"] == source.name
+        mine, theirs = (pd.read_parquet(d / "episodes.parquet").drop(columns="wall_s")
+                        for d in (run, source))  # fmt: skip
+        assert len(mine) == len(theirs) > graft["episode"]
+        pd.testing.assert_frame_equal(mine, theirs)
