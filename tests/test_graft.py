@@ -138,3 +138,17 @@ def test_graft_checks_the_destinations_own_work(tmp_path, source):
     write(saved.rows, saved.eval_rows)
     record = graft(src_dir, dest, checkpoint=archive / "6.pt", states=[archive / "6.pt"])
     assert record["evaluated"] == [6]
+
+
+def test_the_command_line_says_what_is_wrong(tmp_path, source, capsys):
+    from protocols.graft import main
+
+    _, src_dir, archive = source
+    assert main([str(tmp_path / "nothing"), str(tmp_path)]) == 2
+    assert "no spec.json (not a run directory)" in capsys.readouterr().err
+    _, dest = _fresh_dest(tmp_path)
+    assert main([str(src_dir), str(dest), "--checkpoint", str(tmp_path / "none.pt")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    args = [str(src_dir), str(dest.parent), "--checkpoint", str(archive / "6.pt")]
+    assert main([*args, "--state", str(archive / "3.pt"), "--state", str(archive / "6.pt")]) == 0
+    assert "at episode 6" in capsys.readouterr().out
