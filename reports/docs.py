@@ -72,6 +72,19 @@ def _steps(log: str, **options) -> Callable[[Path], str]:
     return build
 
 
+def _probes(files: dict[str, str]) -> Callable[[Path], str]:
+    """The start-state probes (``protocols.probe``): label -> its committed ``--out``."""
+
+    def build(root: Path) -> str:
+        from protocols import probe
+
+        frames = {label: pd.read_parquet(_results(root, f"collapses/{name}.parquet"))
+                  for label, name in files.items()}  # fmt: skip
+        return probe.markdown(probe.table(frames))
+
+    return build
+
+
 #: every table of docs/fidelity.md: name -> the function that computes its Markdown from the root
 #: of a checkout (``reference-results/`` below it)
 BLOCKS: dict[str, Callable[[Path], str]] = {
@@ -97,6 +110,14 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
         "sensitivity-cartpole-fffb-traces-off-seed9-ep212-215", obs=(0,)
     ),
     "late-collapse-fffb-seed4": _steps("sensitivity-cartpole-fffb-seed4-ep239-243", obs=(0,)),
+    "late-collapse-tau-0.1-seed2": _steps(
+        "sensitivity-cartpole-avx2-fffb-tau-0.1-seed2-ep245-251", obs=(0,)
+    ),
+    "probe-avx2": _probes(
+        {
+            "fffb-tau-0.1 seed 2": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed2-ep248",
+        }
+    ),
     "paper-snake-runs": _snake("paper-snake", "runs"),
     "paper-snake-policies": _snake("paper-snake", "policies"),
     "paper-snake-per-run": _snake("paper-snake", "per-run"),
