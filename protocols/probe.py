@@ -12,7 +12,11 @@ episodes (each from the same state again):
 - ``earlier``: from the start states of the ``--before`` episodes before E, one stream each
   (the same streams), frozen and learning;
 - ``stored``: once from E's start state with the run's own generator, learning: this is the
-  stored episode E, and its steps and score are checked against the store.
+  stored episode E, and its steps and score are checked against the store;
+- with ``--policies fb,ff``: from E's own start, frozen, each of those policies acting alone
+  (sampled, the same streams): condition ``frozen, fb alone``. Whether pi_FB alone falls where
+  the composed policy falls says whether the mixture's hand-over to pi_FF is what fails
+  (:data:`HANDOVER`, pre-declared in docs/fidelity.md).
 
 A *fall* is an episode that ends before the time limit (``terminated``). Each row is one
 episode: ``condition`` (frozen / learning), ``start`` (the episode whose start state it played),
@@ -39,7 +43,17 @@ import pandas as pd
 from protocols import markdown as md
 from protocols import replay as replay_mod
 
-__all__ = ["READINGS", "main", "markdown", "probe", "reading", "summary", "table"]
+__all__ = [
+    "HANDOVER",
+    "READINGS",
+    "handover",
+    "main",
+    "markdown",
+    "probe",
+    "reading",
+    "summary",
+    "table",
+]
 
 
 def _stream_seed(seed: int, stream: int) -> int:
@@ -56,12 +70,21 @@ def probe(
     checkpoint: Path | None = None,
     before: int = 10,
     streams: int = 10,
+    policies: tuple[str, ...] = (),
     progress: Callable[[str], None] | None = None,
 ) -> pd.DataFrame:
     """The probe of the module docstring: one row per played episode."""
     if streams < 1 or before < 0:
         raise ValueError(f"streams must be >= 1 and before >= 0, got {streams} and {before}")
+    from protocols import methods
+
+    policies = tuple(policies)
     session = replay_mod.start(run_dir, checkpoint)
+    unknown = sorted(set(policies) - set(methods.modes(session.spec.method)))
+    if unknown:
+        session.env.close()
+        raise ValueError(f"policies {unknown}: {session.spec.method} acts with "
+                         f"{', '.join(methods.modes(session.spec.method))}")  # fmt: skip
     if not session.episode <= episode < session.spec.episodes:
         raise ValueError(
             f"episode {episode}: the replay starts at episode {session.episode} and the run has "
@@ -75,16 +98,21 @@ def probe(
         core = session.core
         state = core.seed_state(0)
 
-        def run(start_of: int, learn: bool, stream: int | None, starts: str) -> None:
+        def run(start_of: int, learn: bool, stream: int | None, starts: str,
+                policy: str | None = None) -> None:  # fmt: skip
             core.load_seed_state(0, state)
             if stream is not None:
                 core.gens[0].manual_seed(_stream_seed(session.spec.seed, stream))
             steps, score, log, fell = replay_mod.play(
-                session, start_of, learn=learn, log=True, measure=False
-            )
+                session, start_of, learn=learn, log=True, measure=False,
+                mode=policy or "composed",
+            )  # fmt: skip
             x = np.array([r["obs_0"] for r in log])
             x_lo, x_hi = float(x.min()), float(x.max())
-            rows.append({"condition": "learning" if learn else "frozen", "start": start_of,
+            condition = "learning" if learn else "frozen"
+            if policy is not None:
+                condition += f", {policy} alone"
+            rows.append({"condition": condition, "start": start_of,
                          "starts": starts, "stream": -1 if stream is None else stream,
                          "steps": steps, "score": score, "fell": fell, "obs0_min": x_lo,
                          "obs0_max": x_hi})  # fmt: skip
@@ -106,6 +134,9 @@ def probe(
                 run(episode, learn, k, "own")
             for k, start_of in enumerate(range(episode - before, episode)):
                 run(start_of, learn, k % streams, "earlier")
+        for policy in policies:
+            for k in range(streams):
+                run(episode, False, k, "own", policy)
     finally:
         session.env.close()
     return pd.DataFrame(rows)
@@ -141,6 +172,25 @@ def reading(rows: pd.DataFrame) -> str:
     return "; ".join(hits) if hits else "undecided"
 
 
+#: the pre-declared readings of ``--policies fb`` (docs/fidelity.md): name -> the condition on
+#: the fall shares from E's own start, frozen, of the composed policy and of pi_FB alone
+HANDOVER = {
+    "the hand-over to FF": lambda composed, fb: composed >= 0.7 and fb <= 0.3,
+    "FB fails there too": lambda composed, fb: fb >= 0.7,
+}
+
+
+def handover(rows: pd.DataFrame) -> str:
+    """The pre-declared reading of the FB-alone episodes (:data:`HANDOVER`), "undecided", or
+    "" for a probe without them."""
+    k, n = _share(rows, "frozen, fb alone", "own")
+    if not n:
+        return ""
+    c, m = _share(rows, "frozen", "own")
+    hits = [name for name, rule in HANDOVER.items() if rule(c / m, k / n)]
+    return "; ".join(hits) if hits else "undecided"
+
+
 def table(probes: dict[str, pd.DataFrame]) -> pd.DataFrame:
     """One row per probe (label -> its rows): the stored episode's steps, the falls of each
     cell as "k of n", and the reading."""
@@ -154,6 +204,12 @@ def table(probes: dict[str, pd.DataFrame]) -> pd.DataFrame:
                 k, n = _share(rows, condition, starts)
                 row[f"{condition}, {starts} start: falls"] = f"{k} of {n}"
         row["reading"] = reading(rows)
+        alone = [c for c in rows["condition"].unique() if c.endswith(" alone")]
+        for condition in alone:
+            k, n = _share(rows, condition, "own")
+            row[f"{condition}, own start: falls"] = f"{k} of {n}"
+        if alone:
+            row["FB alone: reading"] = handover(rows)
         out.append(row)
     return pd.DataFrame(out)
 
@@ -189,11 +245,17 @@ def main(argv: list[str] | None = None) -> int:
         default=10,
         help="action-noise streams from E's own start (default 10)",
     )
+    parser.add_argument(
+        "--policies",
+        default="",
+        help="also play E's own start frozen with each of these policies alone, e.g. fb,ff",
+    )
     parser.add_argument("--out", type=Path, required=True, help="one row per episode (.parquet)")
     args = parser.parse_args(argv)  # fmt: skip
     try:
         rows = probe(args.run_dir, args.episode, checkpoint=args.checkpoint, before=args.before,
                      streams=args.streams,
+                     policies=tuple(p for p in args.policies.split(",") if p),
                      progress=lambda line: print(line, file=sys.stderr, flush=True))  # fmt: skip
     except ValueError as err:
         parser.error(str(err))
@@ -201,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     rows.to_parquet(args.out)
     print(summary(rows).to_string(index=False))
     print(f"reading (docs/fidelity.md): {reading(rows)}")
+    if handover(rows):
+        print(f"FB alone (docs/fidelity.md): {handover(rows)}")
     print(f"{len(rows)} episodes in {args.out}")
     return 0
 

@@ -120,9 +120,11 @@ def play(
     learn: bool = True,
     log: bool = False,
     measure: bool | None = None,
+    mode: str = "composed",
 ) -> tuple[int, float, list[dict[str, Any]], bool]:
     """One episode from the start state of episode ``start_of`` (its reset seed), the learner
-    learning online as in training (``learn``) or only acting; returns its steps, score, with
+    learning online as in training (``learn``) or only acting, with the policy ``mode`` (the
+    composed one, as in training, or e.g. ``fb`` alone, sampled); returns its steps, score, with
     ``log`` one row per step (metrics, observation, action), and whether it ended by
     termination (not the time limit). ``measure`` (default: ``log``): the gradient norms at
     every step rather than every ``DIAGNOSE_EVERY``-th. Leaves ``session.episode`` alone."""
@@ -137,7 +139,7 @@ def play(
         obs, _ = env.reset(seed=run_mod.episode_seed(session.spec.seed, start_of))
         score, steps, done, term = 0.0, 0, False, False
         while not done:
-            action = core.act(obs[None])
+            action = core.act(obs[None], mode=mode)
             nxt, reward, term, trunc, _ = env.step(action[0])
             if learn:
                 metrics = core.observe(obs[None], action, np.array([float(reward)]), nxt[None],

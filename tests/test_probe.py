@@ -105,3 +105,38 @@ def test_the_table_has_one_row_per_probe():
     assert frame.loc[0, "stored episode E (steps)"] == 86 and frame.loc[0, "E"] == 7
     text = probe_mod.markdown(frame)
     assert text.splitlines()[0].startswith("| collapse | E |") and len(text.splitlines()) == 4
+
+
+def test_policies_alone_play_the_own_start_frozen_with_the_same_streams(stored):
+    rows = probe_mod.probe(stored, 2, before=1, streams=2, policies=("fb", "ff"))
+    base = probe_mod.probe(stored, 2, before=1, streams=2)
+    pd.testing.assert_frame_equal(rows.iloc[: len(base)], base)  # the other cells unchanged
+    for policy in ("fb", "ff"):
+        part = rows[rows["condition"] == f"frozen, {policy} alone"]
+        assert part["starts"].tolist() == ["own", "own"] and part["stream"].tolist() == [0, 1]
+        assert part["start"].tolist() == [2, 2]
+    with pytest.raises(ValueError, match="policies \\['nope'\\]: fffb acts with"):
+        probe_mod.probe(stored, 2, policies=("nope",))
+
+
+def _with_fb(cells: pd.DataFrame, falls: int, n: int = 10) -> pd.DataFrame:
+    alone = [{"condition": "frozen, fb alone", "starts": "own", "start": 7,
+              "steps": 50 if j < falls else 1000, "fell": j < falls} for j in range(n)]  # fmt: skip
+    return pd.concat([cells, pd.DataFrame(alone)], ignore_index=True)
+
+
+@pytest.mark.parametrize(("composed", "fb", "want"), [
+    (7, 3, "the hand-over to FF"),
+    (9, 4, "undecided"),
+    (6, 0, "undecided"),
+    (9, 7, "FB fails there too"),
+    (2, 8, "FB fails there too"),
+])  # fmt: skip
+def test_the_fb_alone_readings_are_the_pre_declared_thresholds(composed, fb, want):
+    rows = _with_fb(_cells(composed, 0, 0), fb)
+    assert probe_mod.handover(rows) == want
+    frame = probe_mod.table({"a": rows})
+    assert frame.loc[0, "frozen, fb alone, own start: falls"] == f"{fb} of 10"
+    assert frame.loc[0, "FB alone: reading"] == want
+    assert probe_mod.handover(_cells(composed, 0, 0)) == ""
+    assert "FB alone: reading" not in probe_mod.table({"a": _cells(composed, 0, 0)})
