@@ -62,8 +62,9 @@ class NoFinishedRuns(ValueError):
 
 
 def _boot_mean(x: np.ndarray) -> tuple[float, float]:
-    """95% percentile-bootstrap interval of the mean of ``x`` over runs (2000 resamples)."""
-    _, lo, hi, _ = metrics.bootstrap_band(np.asarray(x, dtype=float)[:, None], reps=2000)
+    """95% percentile-bootstrap interval of the mean of ``x`` over runs (2000 resamples), of
+    the values in sorted order, so that it does not depend on the order the runs were read in."""
+    _, lo, hi, _ = metrics.bootstrap_band(np.sort(np.asarray(x, dtype=float))[:, None], reps=2000)
     return float(lo[0]), float(hi[0])
 
 

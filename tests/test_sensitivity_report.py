@@ -118,3 +118,13 @@ def test_methods_come_in_the_protocols_order_then_the_rest():
         "b", "a", "c"
     ]  # fmt: skip
     assert sensitivity.method_order(done, None) == ["a", "c", "b"]
+
+
+def test_an_interval_does_not_depend_on_the_order_the_runs_were_read_in():
+    from reports import sensitivity
+
+    x = np.random.default_rng(3).normal(size=17)
+    assert sensitivity._boot_mean(x) == sensitivity._boot_mean(x[::-1])
+    assert sensitivity._boot_mean(x) == sensitivity._boot_mean(
+        np.random.default_rng(4).permutation(x)
+    )
