@@ -33,7 +33,7 @@ from protocols import methods
 from protocols import run as run_mod
 from protocols.run import RunResult, RunSpec, StepMeans
 
-__all__ = ["group_key", "train_group"]
+__all__ = ["evaluate_group", "group_key", "train_group"]
 
 
 def group_key(spec: RunSpec) -> str:
@@ -157,7 +157,7 @@ def train_group(
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
         due = [i for i in active if eval_due(i)]
         if due:
-            _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes)
+            evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes)
         for i in active:
             if finished[i]:
                 continue
@@ -259,7 +259,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
             eps = [eps[p] for p in keep]
 
 
-def _evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes) -> None:
+def evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes) -> None:
     """The evaluation of the runs ``due`` (``protocols.train.evaluate``), batched: per policy x
     failure x episode k, every run's seed acts deterministically on its own env from
     ``eval_seed(s, k)``."""

@@ -127,8 +127,8 @@ def _rows_equal(a: list[dict[str, Any]], b: list[dict[str, Any]], *, timing: boo
 
 def _evaluate(spec: RunSpec, resolved, state: dict[str, Any], episode: int) -> list[dict]:
     """The evaluation due after ``episode`` episodes, from the learner state ``state``, as a
-    training run computes it (:func:`protocols.batched._evaluate_group`, a group of one)."""
-    from protocols.batched import _evaluate_group
+    training run computes it (:func:`protocols.batched.evaluate_group`, a group of one)."""
+    from protocols.batched import evaluate_group
 
     torch.set_num_threads(1)
     env = run_mod.make_env(spec)
@@ -139,7 +139,7 @@ def _evaluate(spec: RunSpec, resolved, state: dict[str, Any], episode: int) -> l
                                     seeds, **resolved.overrides)  # fmt: skip
         core.load_seed_state(0, state)
         rows: list[list[dict]] = [[]]
-        _evaluate_group(core, [0], [spec], [eval_envs], rows, [episode],
+        evaluate_group(core, [0], [spec], [eval_envs], rows, [episode],
                         methods.modes(spec.method))  # fmt: skip
     finally:
         run_mod.close_envs(env, eval_envs)
