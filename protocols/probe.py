@@ -211,7 +211,7 @@ def table(probes: dict[str, pd.DataFrame]) -> pd.DataFrame:
         if alone:
             row["FB alone: reading"] = handover(rows)
         out.append(row)
-    return pd.DataFrame(out)
+    return pd.DataFrame(out).fillna("-")  # a cell a probe did not play
 
 
 def markdown(frame: pd.DataFrame) -> str:

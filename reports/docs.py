@@ -113,9 +113,13 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "late-collapse-tau-0.1-seed2": _steps(
         "sensitivity-cartpole-avx2-fffb-tau-0.1-seed2-ep245-251", obs=(0,)
     ),
+    "late-collapse-tau-0.1-seed5": _steps(
+        "sensitivity-cartpole-avx2-fffb-tau-0.1-seed5-ep263-268", obs=(0,)
+    ),
     "probe-avx2": _probes(
         {
             "fffb-tau-0.1 seed 2": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed2-ep248",
+            "fffb-tau-0.1 seed 5": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed5-ep266",
         }
     ),
     "paper-snake-runs": _snake("paper-snake", "runs"),

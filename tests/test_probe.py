@@ -140,3 +140,5 @@ def test_the_fb_alone_readings_are_the_pre_declared_thresholds(composed, fb, wan
     assert frame.loc[0, "FB alone: reading"] == want
     assert probe_mod.handover(_cells(composed, 0, 0)) == ""
     assert "FB alone: reading" not in probe_mod.table({"a": _cells(composed, 0, 0)})
+    mixed = probe_mod.table({"a": rows, "b": _cells(composed, 0, 0)})
+    assert mixed.loc[1, "FB alone: reading"] == "-"  # a cell the second probe did not play
