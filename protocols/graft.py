@@ -25,7 +25,9 @@ What is checked before anything is written (each failure names what differs and 
   failure and episode limit (everything but ``eval``), the same method configuration and the same
   computation, which is also this machine's (the evaluations computed here must be the ones the
   source's machine would have computed);
-- every ``--state`` is the source's: its episode rows are the first rows of the checkpoint's;
+- the checkpoint is the source's (its episode rows are the first rows of the source's
+  ``episodes.parquet``), and so is every ``--state`` (its rows are the first rows of the
+  checkpoint's);
 - what the destination has trained itself agrees: its episode rows are the source's first rows
   (every column but ``wall_s``), and where it has evaluated itself, the evaluation computed from
   the source's state at that episode (when a ``--state`` gives it) is its own, row for row; its
@@ -182,6 +184,11 @@ def _graft(source_run: Path, dest: Path, checkpoint, states, progress) -> dict[s
             "with --checkpoint)"
         )
     base = run_mod.load_checkpoint(checkpoint)
+    stored = (pd.read_parquet(source_run / store.EPISODES).to_dict("records")
+              if (source_run / store.EPISODES).exists() else [])  # fmt: skip
+    if not _rows_equal(base.rows, stored[: len(base.rows)], timing=True):
+        raise GraftError(f"{checkpoint} is not a checkpoint of {source_run}: its episodes are not "
+                         "the run's first episodes")  # fmt: skip
     if store.is_done(dest):
         raise GraftError(f"{dest} is done: nothing to continue")
 

@@ -101,6 +101,8 @@ def test_graft_refuses_what_is_not_one_training_run(tmp_path, source):
                 "eval_rows": saved.eval_rows}, fake)  # fmt: skip
     with pytest.raises(GraftError, match="not a state of the source run"):
         graft(src_dir, dest, checkpoint=archive / "6.pt", states=[fake, archive / "6.pt"])
+    with pytest.raises(GraftError, match="is not a checkpoint of"):
+        graft(src_dir, dest, checkpoint=fake, states=[archive / "3.pt"])
     assert not (dest / store.CHECKPOINT).exists()  # nothing written by a refusal
     # a destination another process trains
     with store.claim([dest]) as (claimed, _):
