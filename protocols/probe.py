@@ -41,6 +41,7 @@ import numpy as np
 import pandas as pd
 
 from protocols import markdown as md
+from protocols import methods
 from protocols import replay as replay_mod
 
 __all__ = [
@@ -76,15 +77,14 @@ def probe(
     """The probe of the module docstring: one row per played episode."""
     if streams < 1 or before < 0:
         raise ValueError(f"streams must be >= 1 and before >= 0, got {streams} and {before}")
-    from protocols import methods
-
     policies = tuple(policies)
     session = replay_mod.start(run_dir, checkpoint)
-    unknown = sorted(set(policies) - set(methods.modes(session.spec.method)))
+    modes = methods.modes(session.spec.method)
+    unknown = sorted(set(policies) - set(modes))
     if unknown:
         session.env.close()
         raise ValueError(f"policies {unknown}: {session.spec.method} acts with "
-                         f"{', '.join(methods.modes(session.spec.method))}")  # fmt: skip
+                         f"{', '.join(modes)}")  # fmt: skip
     if not session.episode <= episode < session.spec.episodes:
         raise ValueError(
             f"episode {episode}: the replay starts at episode {session.episode} and the run has "
@@ -263,8 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     rows.to_parquet(args.out)
     print(summary(rows).to_string(index=False))
     print(f"reading (docs/fidelity.md): {reading(rows)}")
-    if handover(rows):
-        print(f"FB alone (docs/fidelity.md): {handover(rows)}")
+    fb_alone = handover(rows)
+    if fb_alone:
+        print(f"FB alone (docs/fidelity.md): {fb_alone}")
     print(f"{len(rows)} episodes in {args.out}")
     return 0
 
