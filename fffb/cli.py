@@ -109,10 +109,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     from protocols.run import RunSpec
     from protocols.train import train_run
 
+    _check_env_workers(args)
     _get_task(args.task)
     if args.method not in methods.names():
         raise UsageError(
             f"unknown method {args.method!r}; valid methods: " + ", ".join(methods.names())
+        )
+    if args.device and args.device != "cpu" and not methods.batchable(args.method):
+        raise UsageError(
+            f"--device {args.device}: {args.method} runs on the CPU (only the seed-batched FB/FF "
+            "methods have a device learner: "
+            + ", ".join(filter(methods.batchable, methods.names()))
+            + ")"
         )
     try:
         spec = RunSpec(
@@ -158,7 +166,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             if busy:
                 raise UsageError(f"{out} is being trained by another process ({busy[out]}); "
                                  "nothing was written: wait for it to end")  # fmt: skip
-            result = train_run(spec, out, progress=progress, should_stop=stop)
+            result = train_run(spec, out, progress=progress, should_stop=stop,
+                               env_workers=args.env_workers)  # fmt: skip
     except (RunDirError, StaleRunError) as err:
         raise UsageError(str(err)) from None
     finally:
@@ -189,6 +198,27 @@ def _check_writable(path: Path, what: str) -> None:
         raise UsageError(f"{what} {path}: {probe} is not writable by this user; choose another")
 
 
+def _check_env_workers(args: argparse.Namespace) -> None:
+    if args.env_workers < 0:
+        raise UsageError(
+            f"--env-workers must be >= 0 (0: the envs step in the learner's process; K >= 1: in "
+            f"K worker processes per group of seeds), got {args.env_workers}"
+        )
+
+
+def _add_env_workers_option(p: argparse.ArgumentParser) -> None:
+    """``--env-workers`` (``fffb train``, ``fffb run``): :mod:`protocols.envpool`."""
+    p.add_argument(
+        "--env-workers",
+        type=int,
+        default=0,
+        metavar="K",
+        help="step a seed-batched group's envs in K worker processes at once, e.g. when its "
+        "learner runs on a GPU (default 0: in the learner's process, one after another); the "
+        "numbers are the same either way; baselines step their env in their own process",
+    )
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from protocols import runner, spec, store
 
@@ -206,6 +236,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    _check_env_workers(args)
     _check_writable(Path(args.out), "--out")
     planned = runner.expand(protocol, Path(args.out))
     root = Path(args.out) / protocol.name
@@ -235,6 +266,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             address=args.address,
             progress=not args.quiet,
             batch=not args.no_batch,
+            env_workers=args.env_workers,
         )
     except (RuntimeError, StaleRunError) as err:  # e.g. Ray absent; a run of an older config
         raise UsageError(str(err)) from None
@@ -488,6 +520,22 @@ def spec_final(spec, episodes) -> float:
     return tasks.get(spec.task).success.final_score(episodes["score"].tolist())
 
 
+def _check_device() -> None:
+    """A bad ``--device`` (or one the kernels cannot use) fails before any work is planned."""
+    from fffb import fused
+    from fffb.device import default_device
+
+    try:
+        device = default_device()
+    except ValueError as err:
+        raise UsageError(f"--device: {err}") from None
+    if device.type != "cpu" and fused.default_kernels() == "compiled":
+        raise UsageError(
+            f"--kernels compiled (inductor's C++ program) runs on the CPU only; with --device "
+            f"{device} use --kernels eager or fused"
+        )
+
+
 def _add_kernels_option(p: argparse.ArgumentParser) -> None:
     """``--kernels`` (``fffb train``, ``fffb run``): :data:`fffb.fused.KERNELS`."""
     p.add_argument(
@@ -497,6 +545,18 @@ def _add_kernels_option(p: argparse.ArgumentParser) -> None:
         help="how the FB/FF method's update is computed (default: $FFFB_KERNELS, else fused; "
         "compiled: the whole update as one torch.compile program, which takes minutes to "
         "compile once per machine and is faster for one seed and small groups)",
+    )
+
+
+def _add_device_option(p: argparse.ArgumentParser) -> None:
+    """``--device`` (``fffb train``, ``fffb run``): :mod:`fffb.device`."""
+    p.add_argument(
+        "--device",
+        default=None,
+        metavar="DEVICE",
+        help="where the FB/FF method's learner computes: cpu, cuda or cuda:K (default: "
+        "$FFFB_DEVICE, else cpu); envs, draws and checkpoints stay on the CPU, baselines run "
+        "on the CPU; a GPU's runs are other runs than the CPU's (recorded, never mixed)",
     )
 
 
@@ -540,7 +600,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a method config field (JSON value), repeatable",
     )
     p.add_argument("--max-episode-steps", type=int, default=None)
+    _add_env_workers_option(p)
     _add_kernels_option(p)
+    _add_device_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("run", help="run a protocol (a sweep), skipping runs already done")
@@ -574,7 +636,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="one process per run (default: the seeds of a batchable method train as one batch)",
     )
     p.add_argument("--backend", choices=["local", "ray"], default="local")
+    _add_env_workers_option(p)
     _add_kernels_option(p)
+    _add_device_option(p)
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_run)
@@ -671,7 +735,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "kernels", None):  # read by fffb.fused.default_kernels, here and in workers
         os.environ["FFFB_KERNELS"] = args.kernels
+    if getattr(args, "device", None):  # read by fffb.device.default_device, here and in workers
+        os.environ["FFFB_DEVICE"] = args.device
     try:
+        if getattr(args, "device", None) or getattr(args, "kernels", None):
+            _check_device()
         if args.imports:
             from protocols.spec import import_plugins
 

@@ -53,7 +53,7 @@ def standard_t(
     gradient); ``torch.distributions.StudentT.rsample`` does the same but from the global RNG.
     """
     df = df.expand(shape)
-    x = torch.randn(shape, generator=generator)
+    x = torch.randn(shape, generator=generator, device=generator.device)
     g = 2.0 * torch._standard_gamma(0.5 * df, generator=generator)
     return x * torch.rsqrt(g / df)
 

@@ -104,10 +104,10 @@ def _two_rows(name: str, fn, args: tuple, written: Sequence[int]) -> None:
     padded = []
     for i, a in enumerate(args):
         if isinstance(a, torch.Tensor) and a.dim() >= 1 and a.shape[0] == 1:
-            key = (name, i, tuple(a.shape), a.dtype)
+            key = (name, i, tuple(a.shape), a.dtype, a.device)
             buf = _scratch.get(key)
             if buf is None:
-                buf = _scratch[key] = torch.empty((2, *a.shape[1:]), dtype=a.dtype)
+                buf = _scratch[key] = torch.empty((2, *a.shape[1:]), dtype=a.dtype, device=a.device)
             a = buf.copy_(a.expand(2, *a.shape[1:]))
         padded.append(a)
     fn(*padded)

@@ -147,7 +147,9 @@ class _SoftplusC(torch.autograd.Function):
 def scalar_pow(base: float, exponent: torch.Tensor) -> torch.Tensor:
     """base ** exponent [N] (float64), one Python power per element: ``pow`` of a tensor rounds
     an element differently in the vector body and the scalar tail, and N decides which."""
-    return torch.tensor([base ** float(e) for e in exponent.tolist()], dtype=torch.float64)
+    return torch.tensor(
+        [base ** float(e) for e in exponent.tolist()], dtype=torch.float64, device=exponent.device
+    )
 
 
 def row_reduce(fn, x: torch.Tensor) -> torch.Tensor:

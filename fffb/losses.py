@@ -126,11 +126,12 @@ class BatchedTemperature:
     [N], as the scalar version's Python floats), never pooled across seeds."""
 
     def __init__(
-        self, n: int, mode: str, tau: float, scale: float, decay: float, floor: float
-    ) -> None:
+        self, n: int, mode: str, tau: float, scale: float, decay: float, floor: float,
+        device: torch.device | str = "cpu",
+    ) -> None:  # fmt: skip
         self.mode, self.tau0, self.scale, self.decay, self.floor = mode, tau, scale, decay, floor
-        self.mean_sq = torch.zeros(n, dtype=torch.float64)
-        self.count = torch.zeros(n, dtype=torch.int64)
+        self.mean_sq = torch.zeros(n, dtype=torch.float64, device=device)
+        self.count = torch.zeros(n, dtype=torch.int64, device=device)
 
     STATE = ("mean_sq", "count")
 
@@ -139,7 +140,8 @@ class BatchedTemperature:
         """tau per seed, float64 [N]."""
         n = self.mean_sq.shape[0]
         if self.mode == "fixed":
-            return torch.full((n,), float(self.tau0), dtype=torch.float64)
+            return torch.full((n,), float(self.tau0), dtype=torch.float64,
+                              device=self.mean_sq.device)  # fmt: skip
         rms = torch.sqrt(self.mean_sq / (1.0 - scalar_pow(self.decay, self.count)))
         tau = (self.scale * rms).clamp_min(self.floor)
         return torch.where(self.count == 0, max(self.floor, self.tau0), tau)

@@ -203,8 +203,19 @@ class BatchedFFFB:
         keep_modules: bool = False,
         fused: bool = False,
         compiled: bool = False,
+        device: torch.device | str = "cpu",
     ) -> None:
         self.cfg = cfg = config if config is not None else FFFBConfig()
+        # where the learner's tensors live (``device``); the initial values, every seed's
+        # generator and its draws stay on the CPU, so a seed starts and samples alike anywhere
+        self.device = dev = torch.device(device)
+        if compiled and dev.type != "cpu":
+            raise ValueError(
+                f"compiled=True (fffb.compiled, inductor's C++ backend) runs on the CPU; for "
+                f"device {str(dev)!r} use the eager or fused kernels"
+            )
+        if dev.type != "cpu" and cfg.optimizer == "tlaprop":
+            raise ValueError("optimizer='tlaprop' (the reference) runs on the CPU only")
         if compiled and (cfg.optimizer != "fast" or math.isinf(cfg.k_dof)):
             raise ValueError(
                 "compiled=True (fffb.compiled) computes td-AmsProp with t-momentum: it needs "
@@ -227,7 +238,8 @@ class BatchedFFFB:
         modules, self.gens, self._sample_seqs = [], [], []
         for seed in self.seeds:
             init_gen, gen, sample_seq = _seed_generators(seed)
-            with torch.random.fork_rng(devices=[]):  # default inits must not touch the global RNG
+            # default inits must not touch the global RNG; built on the CPU whatever the device
+            with torch.random.fork_rng(devices=[]), torch.device("cpu"):
                 modules.append(FFFBNetworks(self.obs_size, self.act_size, cfg, init_gen))
             self.gens.append(gen)
             self._sample_seqs.append(sample_seq)
@@ -241,12 +253,12 @@ class BatchedFFFB:
         self.value_layout = SegmentLayout(self.layout.numels[: self.n_value_tensors])
         self.n_value = self.value_layout.numel
         self.flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
-                                 for m in modules])  # fmt: skip  # [N, P]
+                                 for m in modules]).to(dev)  # fmt: skip  # [N, P]
         self.grad = torch.zeros_like(self.flat)
         self.flat_target = self.flat[:, : self.n_value].clone()  # t-soft target of V
         self._buffer_strides = {k: b.stride() for k, b in template.named_buffers()}
         self.esn_buffers = {
-            k: self._restride(k, torch.stack([dict(m.named_buffers())[k] for m in modules]))
+            k: self._restride(k, torch.stack([dict(m.named_buffers())[k] for m in modules]).to(dev))
             for k in self._buffer_strides if k.startswith("esn_")
         }  # fmt: skip
         self.modules = modules if keep_modules else None
@@ -268,36 +280,39 @@ class BatchedFFFB:
         self.target = BatchedTSoft(self.flat[:, : self.n_value], self.flat_target,
                                    self.value_layout, cfg.target_tau, cfg.target_nu)  # fmt: skip
         self.traces = BatchedTraces(n, self.layout.numel, cfg.gamma, cfg.lambda_max1,
-                                    cfg.lambda_max2, cfg.kappa)  # fmt: skip
+                                    cfg.lambda_max2, cfg.kappa, dev)  # fmt: skip
         self.temperature = BatchedTemperature(
-            n, cfg.tau_mode, cfg.tau, cfg.tau_scale, cfg.tau_rms_decay, cfg.tau_min
+            n, cfg.tau_mode, cfg.tau, cfg.tau_scale, cfg.tau_rms_decay, cfg.tau_min, dev
         )
         h, a, o = self.parts.template.esn_s.units * cfg.esn_layers, self.act_size, self.obs_size
-        self.hs = torch.zeros(n, 1, h)  # h^s_t: ESN state over s_0..s_{t-1}
-        self.ha = torch.zeros(n, 1, cfg.esn_units * cfg.esn_layers)  # h^a_t over a_0..a_{t-1}
+        self.hs = torch.zeros(n, 1, h, device=dev)  # h^s_t: ESN state over s_0..s_{t-1}
+        # h^a_t over a_0..a_{t-1}
+        self.ha = torch.zeros(n, 1, cfg.esn_units * cfg.esn_layers, device=dev)
         # what act drew, for observe (valid where has_last)
-        self.last = {"hs": torch.zeros(n, 1, h), "ha": torch.zeros_like(self.ha),
-                     **{k: torch.zeros(n, 1, a) for k in ("a", "a_fb", "a_ff", "y_fb", "y_ff")},
-                     "branch": torch.zeros(n, dtype=torch.int64)}  # fmt: skip
-        self.has_last = torch.zeros(n, dtype=torch.bool)
-        self.episodes_done = torch.zeros(n, dtype=torch.int64)  # training episodes ended
+        self.last = {"hs": torch.zeros(n, 1, h, device=dev), "ha": torch.zeros_like(self.ha),
+                     **{k: torch.zeros(n, 1, a, device=dev)
+                        for k in ("a", "a_fb", "a_ff", "y_fb", "y_ff")},
+                     "branch": torch.zeros(n, dtype=torch.int64, device=dev)}  # fmt: skip
+        self.has_last = torch.zeros(n, dtype=torch.bool, device=dev)
+        # training episodes ended
+        self.episodes_done = torch.zeros(n, dtype=torch.int64, device=dev)
         # diagnostics only (nothing learnt reads them): each seed's updates so far, and its
         # episode's step count and running sums for ``value_bias``
-        self.steps_done = torch.zeros(n, dtype=torch.int64)
+        self.steps_done = torch.zeros(n, dtype=torch.int64, device=dev)
         # composed-held's choice this episode (-1: not made yet; evaluation only)
-        self.held = torch.full((n,), -1, dtype=torch.int8)
-        self.diag = {"t": torch.zeros(n, dtype=torch.int64),
-                     "sum_v": torch.zeros(n, dtype=torch.float64),
-                     "sum_g": torch.zeros(n, dtype=torch.float64)}  # fmt: skip
+        self.held = torch.full((n,), -1, dtype=torch.int8, device=dev)
+        self.diag = {"t": torch.zeros(n, dtype=torch.int64, device=dev),
+                     "sum_v": torch.zeros(n, dtype=torch.float64, device=dev),
+                     "sum_g": torch.zeros(n, dtype=torch.float64, device=dev)}  # fmt: skip
         self._groups = {g: [k for k in self.param_names if k.split(".")[0] in parts]
                         for g, parts in _GROUPS.items()}  # fmt: skip
         self._ranges = {g: _span(self.layout, self.param_names, names)
                         for g, names in self._groups.items()}  # fmt: skip
         # outputs at the next state before the last update, for the trace divergence
-        self.base = {"s": torch.zeros(n, 1, o), "v": torch.zeros(n, 1),
-                     **{f"{p}_{k}": torch.ones(n, 1, a) for p in ("fb", "ff")
+        self.base = {"s": torch.zeros(n, 1, o, device=dev), "v": torch.zeros(n, 1, device=dev),
+                     **{f"{p}_{k}": torch.ones(n, 1, a, device=dev) for p in ("fb", "ff")
                         for k in ("df", "loc", "scale")}}  # fmt: skip
-        self.has_base = torch.zeros(n, dtype=torch.bool)
+        self.has_base = torch.zeros(n, dtype=torch.bool, device=dev)
 
     # ------------------------------------------------------------------ buffers and views
     def _bind(self) -> None:
@@ -362,7 +377,7 @@ class BatchedFFFB:
             for i in rows:
                 seq = np.random.SeedSequence(self._sample_seqs[i].entropy, spawn_key=(1, int(seed)))
                 self.gens[i].manual_seed(int(seq.generate_state(1, np.uint64)[0]))
-        idx = slice(None) if index is None else torch.as_tensor(rows, dtype=torch.int64)
+        idx = slice(None) if index is None else self._index(rows)
         self.hs[idx] = 0.0
         self.ha[idx] = 0.0
         self.traces.reset(idx)
@@ -378,14 +393,22 @@ class BatchedFFFB:
                 f"{type(self).__name__} does not support mode {mode!r}; valid modes: {self.modes}"
             )
 
+    def _index(self, rows) -> torch.Tensor:
+        """Row indices as an int64 tensor on the learner's device."""
+        return torch.as_tensor(np.asarray(rows, dtype=np.int64).reshape(-1), device=self.device)
+
+    def _tensor(self, x, dtype, shape) -> torch.Tensor:
+        """An array from the envs (obs, rewards, flags) as a tensor on the learner's device."""
+        return torch.as_tensor(np.asarray(x, dtype=dtype).reshape(shape), device=self.device)
+
     def _obs(self, obs) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(self.n, 1, self.obs_size))
+        return self._tensor(obs, np.float32, (self.n, 1, self.obs_size))
 
     def _live(self, live) -> torch.Tensor | None:
         """None when every seed is live, else the boolean mask [N]."""
         if live is None:
             return None
-        live = torch.as_tensor(np.asarray(live, dtype=bool).reshape(self.n))
+        live = self._tensor(live, bool, self.n)
         return None if bool(live.all()) else live
 
     @torch.no_grad()
@@ -402,18 +425,21 @@ class BatchedFFFB:
         w = self._ratio(fb, ff)[0]  # [N, 1]
         self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it
         mixture = mode in COMPOSED and self.cfg.composition != "sum"
-        y_fb, y_ff = torch.zeros(shape), torch.zeros(shape)
-        u = torch.full((n,), 0.5, dtype=torch.float64)
+        cpu = torch.device("cpu")  # each seed's generator, and so its draws, live there
+        y_fb, y_ff = torch.zeros(shape, device=cpu), torch.zeros(shape, device=cpu)
+        u = torch.full((n,), 0.5, dtype=torch.float64, device=cpu)
         if not deterministic:  # each seed from its own generator, in a single-seed run's order
+            df_fb, df_ff = fb.df.cpu(), ff.df.cpu()  # (no copy on the CPU)
             for i in rows:
                 gen = self.gens[i]
-                y_fb[i] = dist.standard_t(fb.df[i], fb.loc[i].shape, gen)
-                y_ff[i] = dist.standard_t(ff.df[i], ff.loc[i].shape, gen)
+                y_fb[i] = dist.standard_t(df_fb[i], fb.loc[i].shape, gen)
+                y_ff[i] = dist.standard_t(df_ff[i], ff.loc[i].shape, gen)
                 if mixture:
-                    u[i] = torch.rand((), generator=gen).item()
+                    u[i] = torch.rand((), generator=gen, device=cpu).item()
+        y_fb, y_ff, u = y_fb.to(self.device), y_ff.to(self.device), u.to(self.device)
         a_fb, a_ff = fb.loc + fb.scale * y_fb, ff.loc + ff.scale * y_ff
         if mode in COMPOSED and not mixture:
-            branch = torch.full((n,), SUM)
+            branch = torch.full((n,), SUM, device=self.device)
             a = a_fb + a_ff
         elif mixture:
             w1 = w[:, 0]
@@ -422,7 +448,7 @@ class BatchedFFFB:
             branch = torch.where(take_fb, FB, FF)
             a = torch.where(take_fb[:, None, None], a_fb, a_ff)
         else:
-            branch = torch.full((n,), _BRANCH[mode])
+            branch = torch.full((n,), _BRANCH[mode], device=self.device)
             a = a_fb if mode == "fb" else a_ff
         new = {"hs": self.hs, "ha": self.ha, "a": a, "a_fb": a_fb, "a_ff": a_ff, "y_fb": y_fb,
                "y_ff": y_ff, "branch": branch}  # fmt: skip
@@ -473,7 +499,7 @@ class BatchedFFFB:
 
     def _to_env(self, a: torch.Tensor) -> np.ndarray:
         """Squash unbounded actions [..., act_size] into the bounds (infinite bounds: identity)."""
-        return squash_action(a.double().numpy(), self.action_low, self.action_high,
+        return squash_action(a.double().cpu().numpy(), self.action_low, self.action_high,
                              self.cfg.action_squash, self.action_dtype)  # fmt: skip
 
     # ------------------------------------------------------------------ learning
@@ -500,15 +526,15 @@ class BatchedFFFB:
         cfg, parts, last, n = self.cfg, self.parts, self.last, self.n
         rows = range(n) if mask is None else mask.nonzero().flatten().tolist()
         s, s1 = self._obs(obs), self._obs(next_obs)
-        terminated = torch.as_tensor(np.asarray(terminated, dtype=bool).reshape(n))
-        reward = torch.as_tensor(np.asarray(reward, dtype=np.float64).reshape(n, 1))
+        terminated = self._tensor(terminated, bool, n)
+        reward = self._tensor(reward, np.float64, (n, 1))
         diagnose = bool((self.steps_done % DIAGNOSE_EVERY == 0).any())
         if self.compiled and mask is None and not diagnose:
             # fffb.compiled: this update as one program (diagnostics steps and waiting seeds:
             # the code below, with the fused kernels)
             from fffb.compiled import CompiledStep
 
-            truncated_t = torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
+            truncated_t = self._tensor(truncated, bool, n)
             return CompiledStep(self)(s, s1, reward, terminated, truncated_t)
         a = last["a"]
 
@@ -558,7 +584,7 @@ class BatchedFFFB:
             a_s = _rsample(fb, k, self.gens, rows)  # a ~ pi_FB, reparameterised
             reg_a = -dist.log_prob(ff, a_s).mean(1, keepdim=True)  # H(pi_FB||pi_FF), MC
         else:
-            reg_a = torch.zeros(n, 1)
+            reg_a = torch.zeros(n, 1, device=self.device)
         loss_model = model_loss(nll_obs, kl_z, reg_a, w_used, cfg.beta_z, beta_a)
 
         # eq. 24, 31, 32 (the value net is the loss's only user of V(s))
@@ -575,7 +601,7 @@ class BatchedFFFB:
             term_grads = self._term_gradients(log_pi, reg_term, loss_model)
 
         # adaptive eligibility traces: how far did the last update move the outputs at s?
-        div = torch.zeros(n, 1)
+        div = torch.zeros(n, 1, device=self.device)
         if cfg.traces:
             same = self.has_base & (self.base["s"] == s).flatten(1).all(1)
             if bool(same.any()):
@@ -605,12 +631,12 @@ class BatchedFFFB:
                         ("df", "loc", "scale")}}  # fmt: skip
         self.has_base.fill_(True)
         self.has_last.fill_(False)
-        ended = terminated | torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
+        ended = terminated | self._tensor(truncated, bool, n)
         self.episodes_done += ended.to(torch.int64)  # (waiting seeds are restored by observe)
         out = torch.cat([t.detach().reshape(n, 1) for t in (
             w, d, h_fb, h_ff, delta, coef, tau, v, loss_value, loss_model, loss_traj, loss_all,
             nll_obs, kl_z, reg_a, log_pi, decay.float(), div,
-        )], dim=1).double().numpy()  # fmt: skip
+        )], dim=1).double().cpu().numpy()  # fmt: skip
         return {**{name: out[:, j] for j, name in enumerate(METRICS)}, **diagnostics}
 
     def _term_gradients(self, log_pi, reg_term, loss_model) -> dict[str, list]:
@@ -646,8 +672,8 @@ class BatchedFFFB:
         steps = dg["t"].double()
         boot = v_next.detach()[:, 0].double() * gamma * share  # gamma (1 - gamma^T) / (1 - gamma)
         boot = torch.where(terminated, 0.0, boot)
-        ended = terminated | torch.as_tensor(np.asarray(truncated, dtype=bool).reshape(n))
-        nan = torch.full((n,), math.nan, dtype=torch.float64)
+        ended = terminated | self._tensor(truncated, bool, n)
+        nan = torch.full((n,), math.nan, dtype=torch.float64, device=self.device)
         out["value_bias"] = torch.where(ended, (dg["sum_v"] - dg["sum_g"] - boot) / steps, nan)
 
         for k in SAMPLED[1:]:
@@ -659,22 +685,22 @@ class BatchedFFFB:
             eta = [m if r_ is None else (r_ if m is None else m - r_)
                    for m, r_ in zip(lm[:nh], reg, strict=True)]  # fmt: skip
             c_abs, w_model = c.abs(), c + tau
-            norms = {"g_model": w_model * _norm(lm[nh:], n)}
+            norms = {"g_model": w_model * _norm(lm[nh:], n, self.device)}
             for term, grads, weight in (("pg", pg, c_abs), ("reg", reg, w_model),
                                         ("eta", eta, w_model)):  # fmt: skip
-                norms[f"g_{term}_fb"] = weight * _norm(grads[:nf], n)
-                norms[f"g_{term}_ff"] = weight * _norm(grads[nf:], n)
+                norms[f"g_{term}_fb"] = weight * _norm(grads[:nf], n, self.device)
+                norms[f"g_{term}_ff"] = weight * _norm(grads[nf:], n, self.device)
             if cfg.traces:
                 e2 = self.traces.e2
                 for g in ("fb", "ff"):
                     lo, hi = self._ranges[g]
-                    norms[f"g_step_{g}"] = c_abs * _norm([e2[:, lo:hi]], n)
+                    norms[f"g_step_{g}"] = c_abs * _norm([e2[:, lo:hi]], n, self.device)
             else:
                 norms["g_step_fb"], norms["g_step_ff"] = norms["g_pg_fb"], norms["g_pg_ff"]
             for k, val in norms.items():
                 out[k] = torch.where(due, val, nan)
         self.steps_done += 1
-        return {k: val.detach().numpy() for k, val in out.items()}
+        return {k: val.detach().cpu().numpy() for k, val in out.items()}
 
     def _apply_gradient(self, v, log_pi, loss_model, loss_all, delta, coef, tau, div):
         """Write the step's gradient into the flat gradient buffer [N, P]; return the trace
@@ -684,7 +710,7 @@ class BatchedFFFB:
         if not cfg.traces:
             grad.zero_()
             _backward(loss_all.sum())  # eq. 32 directly
-            return torch.ones(self.n, dtype=torch.float64)
+            return torch.ones(self.n, dtype=torch.float64, device=self.device)
         # traced: g = grad(V + ln pi - L_model) (see fffb.traces); untraced: tau L_model
         decay = self.traces.decay(div[:, 0])
         coef64 = coef[:, 0].double()  # the scalar version's Python floats
@@ -742,12 +768,12 @@ class BatchedFFFB:
     def is_finite(self, rows=None) -> np.ndarray:
         """Per seed (of ``rows``, default all): False when any floating state tensor of that seed
         holds NaN or Inf."""
-        idx = torch.arange(self.n) if rows is None else torch.as_tensor(rows, dtype=torch.int64)
-        ok = torch.ones(len(idx), dtype=torch.bool)
+        idx = self._index(range(self.n) if rows is None else rows)
+        ok = torch.ones(len(idx), dtype=torch.bool, device=self.device)
         for v in self._state_tensors().values():
             if v.is_floating_point():
                 ok &= torch.isfinite(v[idx]).reshape(len(idx), -1).all(1)
-        return ok.numpy()
+        return ok.cpu().numpy()
 
     def subset(self, index) -> BatchedFFFB:
         """A new group of seeds ``index`` (copies of their state; the generators are shared, so
@@ -762,7 +788,7 @@ class BatchedFFFB:
         """Write ``other``'s seeds (all, or its ``rows``) into this group's rows ``index``."""
         index = [int(i) for i in np.atleast_1d(index)]
         rows = list(range(other.n)) if rows is None else [int(r) for r in np.atleast_1d(rows)]
-        idx, src_idx = torch.tensor(index), torch.tensor(rows)
+        idx, src_idx = self._index(index), other._index(rows)
         src = other._state_tensors()
         for k, v in self._state_tensors().items():
             v[idx] = src[k][src_idx]
@@ -771,7 +797,9 @@ class BatchedFFFB:
                 self.gens[i].set_state(other.gens[r].get_state())
 
     def state_dict(self) -> dict[str, Any]:
-        tensors = {k: v.detach().clone() for k, v in self._state_tensors().items()}
+        """Every state tensor, on the CPU whatever the learner's device (so a checkpoint loads
+        anywhere)."""
+        tensors = {k: v.detach().cpu().clone() for k, v in self._state_tensors().items()}
         tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
         state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
         if isinstance(self.optimizer, TLaPropAdapter):
@@ -789,8 +817,8 @@ class BatchedFFFB:
     def policy_state(self, i: int) -> dict[str, Any]:
         """Seed i's acting state (``FFFBAgent.policy_state``): all its parameters (the heads
         act, and w needs both) and its ESN reservoirs; no optimizer, trace or target state."""
-        out = {"flat": self.flat[i].detach().clone()}
-        out.update({f"esn.{k}": v[i].detach().clone() for k, v in self.esn_buffers.items()})
+        out = {"flat": self.flat[i].detach().cpu().clone()}
+        out.update({f"esn.{k}": v[i].detach().cpu().clone() for k, v in self.esn_buffers.items()})
         return out
 
     def load_policy_state(self, i: int, state: dict[str, Any]) -> None:
@@ -807,8 +835,8 @@ class BatchedFFFB:
             v.copy_(state[k])
 
     def seed_state(self, i: int) -> dict[str, Any]:
-        """Seed i's state alone (the state of an :class:`FFFBAgent`, N = 1)."""
-        tensors = {k: v[i : i + 1].detach().clone() for k, v in self._state_tensors().items()}
+        """Seed i's state alone (the state of an :class:`FFFBAgent`, N = 1), on the CPU."""
+        tensors = {k: v[i : i + 1].detach().cpu().clone() for k, v in self._state_tensors().items()}
         tensors["generator"] = self.gens[i].get_state()[None]
         return {"config": self.cfg.to_dict(), "n": 1, "tensors": tensors}
 
@@ -833,7 +861,7 @@ class BatchedFFFB:
     def select(self, index) -> None:
         """Keep only seeds ``index`` (in that order): the others leave the group."""
         index = [int(i) for i in np.atleast_1d(index)]
-        idx = torch.tensor(index, dtype=torch.int64)
+        idx = self._index(index)
         self.seeds = [self.seeds[i] for i in index]
         self.gens = [self.gens[i] for i in index]
         self._sample_seqs = [self._sample_seqs[i] for i in index]
@@ -872,10 +900,10 @@ def _span(layout, names, group) -> tuple[int, int]:
     return layout.offsets[idx[0]], layout.offsets[idx[-1]] + layout.numels[idx[-1]]
 
 
-def _norm(tensors, n: int) -> torch.Tensor:
+def _norm(tensors, n: int, device: torch.device) -> torch.Tensor:
     """The L2 norm per row (seed) over a list of [N, ...] tensors (None: zero), float64 [N];
     batch-invariant (:func:`fffb.invariant.row_reduce`)."""
-    total = torch.zeros(n, dtype=torch.float64)
+    total = torch.zeros(n, dtype=torch.float64, device=device)
     for t in tensors:
         if t is None:
             continue
@@ -891,12 +919,14 @@ def column(d, i: int):
 
 def _rsample(d, k: int, gens: list[torch.Generator], rows) -> torch.Tensor:
     """k reparameterised samples per seed of a [N, 1, D] Student-t -> [N, k, D]; seed i's noise
-    from gens[i] with a single-seed run's shape (k, 1, D) (waiting seeds draw nothing)."""
+    from gens[i] with a single-seed run's shape (k, 1, D) (waiting seeds draw nothing), drawn on
+    the CPU (the draws stay differentiable in df through the copy)."""
     n, _, size = d.loc.shape
-    y = torch.zeros(n, k, size)
+    y = torch.zeros(n, k, size, device="cpu")
+    df = d.df.cpu()  # (no copy on the CPU)
     for i in rows:
-        y[i] = dist.standard_t(d.df[i], (k, 1, size), gens[i]).reshape(k, size)
-    return d.loc + d.scale * y
+        y[i] = dist.standard_t(df[i], (k, 1, size), gens[i]).reshape(k, size)
+    return d.loc + d.scale * y.to(d.loc.device)
 
 
 class _ParamList:
@@ -960,9 +990,10 @@ class FFFBAgent(Agent):
         action_high: np.ndarray,
         seed: int = 0,
         config: FFFBConfig | None = None,
+        device: torch.device | str = "cpu",
     ) -> None:
         self.core = core = BatchedFFFB(observation_size, action_low, action_high, [seed], config,
-                                       keep_modules=True)  # fmt: skip
+                                       keep_modules=True, device=device)  # fmt: skip
         self.cfg, self.seed = core.cfg, seed
         self.action_low, self.action_high = core.action_low, core.action_high
         self.action_dtype, self.obs_size, self.act_size = (core.action_dtype, core.obs_size,

@@ -198,14 +198,15 @@ class BatchedTDAmsProp:
         self.lr, self.k_dof, self.betas, self.eps = lr, k_dof, betas, eps
         self.amsgrad = float(amsgrad)
         n, p = param.shape
-        self.step_count = torch.zeros(n, dtype=torch.int64)
-        self.exp_avg = torch.zeros(n, p)
-        self.exp_avg_sq = torch.zeros(n, p)
-        self.max_exp_avg_sq = torch.zeros(n, p)
+        device = param.device
+        self.step_count = torch.zeros(n, dtype=torch.int64, device=device)
+        self.exp_avg = torch.zeros(n, p, device=device)
+        self.exp_avg_sq = torch.zeros(n, p, device=device)
+        self.max_exp_avg_sq = torch.zeros(n, p, device=device)
         beta1 = betas[0]
-        self.dim = torch.tensor(layout.numels, dtype=torch.float32)
+        self.dim = torch.tensor(layout.numels, dtype=torch.float32, device=device)
         self.dof = k_dof * self.dim
-        self.w_t = torch.full((n, len(layout.numels)), beta1 / (1.0 - beta1))
+        self.w_t = torch.full((n, len(layout.numels)), beta1 / (1.0 - beta1), device=device)
 
     STATE = ("step_count", "exp_avg", "exp_avg_sq", "max_exp_avg_sq", "w_t")
 

@@ -44,12 +44,13 @@ class BatchedTraces:
     (float64, as the scalar version's Python float). See the module docstring."""
 
     def __init__(
-        self, n: int, numel: int, gamma: float, lambda1: float, lambda2: float, kappa: float
-    ) -> None:
+        self, n: int, numel: int, gamma: float, lambda1: float, lambda2: float, kappa: float,
+        device: torch.device | str = "cpu",
+    ) -> None:  # fmt: skip
         self.gamma, self.lambda1, self.lambda2, self.kappa = gamma, lambda1, lambda2, kappa
-        self.e1 = torch.zeros(n, numel)
-        self.e2 = torch.zeros(n, numel)
-        self.divergence = torch.zeros(n, dtype=torch.float64)
+        self.e1 = torch.zeros(n, numel, device=device)
+        self.e2 = torch.zeros(n, numel, device=device)
+        self.divergence = torch.zeros(n, dtype=torch.float64, device=device)
 
     STATE = ("e1", "e2", "divergence")
 
@@ -127,9 +128,10 @@ class BatchedTSoft:
         self.layout: SegmentLayout = layout
         self.tau, self.nu, self.eps = tau, nu, eps
         n = source.shape[0]
-        self.weight_sum = torch.full((n, len(layout.numels)), (1.0 - tau) / tau)
-        self.sigma2 = torch.full((n, layout.numel), eps)
-        self.counts = torch.tensor(layout.numels, dtype=torch.float32)
+        device = source.device
+        self.weight_sum = torch.full((n, len(layout.numels)), (1.0 - tau) / tau, device=device)
+        self.sigma2 = torch.full((n, layout.numel), eps, device=device)
+        self.counts = torch.tensor(layout.numels, dtype=torch.float32, device=device)
 
     STATE = ("weight_sum", "sigma2")
 

@@ -14,7 +14,11 @@ do not wait for the group because a batched step costs a fixed part plus a part 
 that waited at each checkpoint for the slowest one would make the group take, per checkpoint
 interval, as many steps as its longest run there, at the fixed cost each. A group resumes from
 the same files as single runs do (each run from its own last checkpoint, wherever the others
-are), and an interrupted group resumes to the identical result."""
+are), and an interrupted group resumes to the identical result.
+
+The runs' envs (training and evaluation) step in this process one after another, or, with
+``env_workers`` K >= 1, in K worker processes at once (:mod:`protocols.envpool`), to the same
+numbers."""
 
 from __future__ import annotations
 
@@ -29,8 +33,9 @@ import pandas as pd
 import torch
 
 from fffb.agent import BatchedAgent
-from protocols import methods
+from protocols import envpool, methods
 from protocols import run as run_mod
+from protocols.envpool import TRAINING, EnvSet
 from protocols.run import RunResult, RunSpec, StepMeans
 
 __all__ = ["evaluate_group", "group_key", "train_group"]
@@ -72,6 +77,7 @@ def train_group(
     progress: Callable[[int, dict[str, Any]], None] | None = None,
     stop_after: int | None = None,
     should_stop: Callable[[], bool] | None = None,
+    env_workers: int = 0,
 ) -> list[RunResult]:
     """Train the runs ``specs`` (one group: see :func:`group_key`) together; run i is written to
     ``run_dirs[i]`` as :func:`protocols.train.train_run` would write it. ``progress(i, row)``
@@ -79,25 +85,38 @@ def train_group(
     (left without ``done``, as train_run's). The method's kernels (``protocols.methods.kernels``)
     are the same whatever the number of seeds, so that a seed's numbers do not depend on its
     group; ``spec.json`` records which (:func:`protocols.run.computation`). ``should_stop``: as
-    train_run's (each run of the group stops at the end of its current episode)."""
+    train_run's (each run of the group stops at the end of its current episode).
+    ``env_workers``: 0 steps the runs' envs in this process, one after another; K >= 1 steps
+    them in K worker processes at the same time (:mod:`protocols.envpool`), with the same
+    results, so it is no part of a run (as the number of seeds in its group is not)."""
     torch.set_num_threads(1)
     if len({group_key(s) for s in specs}) != 1:
         raise ValueError("train_group needs runs that differ only in their seed")
     spec0 = specs[0]
     if not methods.batchable(spec0.method):
         raise ValueError(f"method {spec0.method!r} has no seed-batched implementation")
-    n = len(specs)
+    envpool.check_workers(env_workers)
     outs = [run_mod.open_run(d, spec) for d, spec in zip(run_dirs, specs, strict=True)]
     runs = [run_mod.resolve(spec) for spec in specs]
     # every run's checkpoint (or None) before anything is built: a stale run fails fast
     checkpoints = [run_mod.resume_point(out, run) for out, run in zip(outs, runs, strict=True)]
-    envs = [run_mod.make_env(spec) for spec in specs]
+    envs = envpool.open_envs(specs, env_workers)
+    try:
+        return _train(specs, outs, runs, checkpoints, envs, progress, stop_after, should_stop)
+    finally:
+        envs.close()  # and the env workers end, whether the group ended, stopped or raised
+
+
+def _train(specs: list[RunSpec], outs: list[Path], runs, checkpoints, envs: EnvSet, progress,
+           stop_after, should_stop) -> list[RunResult]:  # fmt: skip
+    """:func:`train_group`'s loop over its runs' envs ``envs``."""
+    spec0, n = specs[0], len(specs)
+    space = envs.spaces(0)
     core: BatchedAgent = methods.make_batched(
-        spec0.method, envs[0].observation_space, envs[0].action_space,
+        spec0.method, space.observation_space, space.action_space,
         [run_mod.agent_seed(s.seed) for s in specs], **runs[0].overrides,
     )  # fmt: skip
     modes = methods.modes(spec0.method)
-    eval_envs = [run_mod.make_eval_envs(spec) for spec in specs]
     rows: list[list[dict[str, Any]]] = [[] for _ in specs]
     eval_rows: list[list[dict[str, Any]]] = [[] for _ in specs]
     episode = [0] * n
@@ -114,11 +133,11 @@ def train_group(
     results: list[RunResult | None] = [None] * n
 
     def finish(i: int) -> None:
-        run_mod.close_envs(envs[i], eval_envs[i])
+        envs.close_run(i)
         policy = None
         if not diverged[i]:
             policy = run_mod.policy_payload(specs[i], episode[i], core.agent_class, core.cfg,
-                                            core.policy_state(i), envs[i])  # fmt: skip
+                                            core.policy_state(i), envs.spaces(i))  # fmt: skip
         results[i] = run_mod.finish(outs[i], rows[i], eval_rows[i], policy)
         finished[i] = True
 
@@ -157,7 +176,7 @@ def train_group(
         # every active run is now at its stop (or diverged): evaluations, checkpoints, the end
         due = [i for i in active if eval_due(i)]
         if due:
-            evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes)
+            evaluate_group(core, due, specs, envs, eval_rows, episode, modes)
         for i in active:
             if finished[i]:
                 continue
@@ -175,7 +194,7 @@ def train_group(
                 stopped[i] = True
     for i in range(n):
         if results[i] is None:  # stopped early
-            run_mod.close_envs(envs[i], eval_envs[i])
+            envs.close_run(i)
             results[i] = RunResult(run_dir=outs[i], episodes=pd.DataFrame(rows[i]),
                                    diverged=False, interrupted_at=interrupted_at[i])  # fmt: skip
     return results  # type: ignore[return-value]
@@ -184,10 +203,11 @@ def train_group(
 def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, progress,
                  should_stop=None, checkpoint=None, left=None) -> None:  # fmt: skip
     """Step the runs ``active`` (one batch of their seeds) until each reaches ``stops[i]``
-    episodes, diverges, or ends an episode after ``should_stop()`` turned True. After every other
-    episode that ends, ``checkpoint(i, batch, pos)`` may save run i (row ``pos`` of ``batch``)
-    before it starts its next episode; ``left(i)`` is told of each run that leaves, once its
-    state is back in ``core``."""
+    episodes, diverges, or ends an episode after ``should_stop()`` turned True (their envs: the
+    group's :class:`protocols.envpool.EnvSet` ``envs``, all stepped in one call per action).
+    After every other episode that ends, ``checkpoint(i, batch, pos)`` may save run i (row
+    ``pos`` of ``batch``) before it starts its next episode; ``left(i)`` is told of each run
+    that leaves, once its state is back in ``core``."""
     batch = core.subset(active)
     members = list(active)  # run index of each batch row
     obs: list[np.ndarray] = []
@@ -196,8 +216,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
     def start(pos: int) -> None:
         i = members[pos]
         batch.reset(pos)
-        o, _ = envs[i].reset(seed=run_mod.episode_seed(specs[i].seed, episode[i]))
-        obs[pos] = o
+        obs[pos] = envs.reset(i, TRAINING, run_mod.episode_seed(specs[i].seed, episode[i]))
         eps[pos] = _Episode(batch.sampled_metrics)
 
     obs = [None] * len(members)  # type: ignore[list-item]
@@ -207,7 +226,7 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
     while members:
         stacked = np.stack(obs)
         actions = batch.act(stacked)
-        steps = [envs[i].step(actions[pos]) for pos, i in enumerate(members)]
+        steps = envs.step([(i, TRAINING, actions[pos]) for pos, i in enumerate(members)])
         next_obs = np.stack([s[0] for s in steps])
         rewards = np.array([float(s[1]) for s in steps])
         terms = np.array([bool(s[2]) for s in steps])
@@ -259,10 +278,13 @@ def _train_phase(core, active, stops, specs, envs, rows, episode, diverged, prog
             eps = [eps[p] for p in keep]
 
 
-def evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes) -> None:
+def evaluate_group(core, due, specs, envs, eval_rows, episode, modes) -> None:
     """The evaluation of the runs ``due`` (``protocols.train.evaluate``), batched: per policy x
     failure x episode k, every run's seed acts deterministically on its own env from
-    ``eval_seed(s, k)``."""
+    ``eval_seed(s, k)``. ``envs``: the group's :class:`protocols.envpool.EnvSet`, or per run its
+    eval envs by failure name (:func:`protocols.run.make_eval_envs`), stepped in this process."""
+    if not isinstance(envs, EnvSet):
+        envs = envpool.LocalEnvs(evals=envs)
     batch = core.subset(due)
     schedule = specs[due[0]].eval
     n = len(due)
@@ -274,13 +296,14 @@ def evaluate_group(core, due, specs, eval_envs, eval_rows, episode, modes) -> No
             for k in range(schedule.episodes):
                 batch.reset()
                 seeds = [run_mod.eval_seed(specs[i].seed, k) for i in due]
-                obs = [eval_envs[i][name].reset(seed=s)[0] for i, s in zip(due, seeds, strict=True)]
+                obs = envs.reset_many([(i, name, s) for i, s in zip(due, seeds, strict=True)])
                 score, steps, active = [0.0] * n, [0] * n, [0] * n
                 live = np.ones(n, dtype=bool)
                 while live.any():
                     actions = batch.act(np.stack(obs), mode=policy, deterministic=True, live=live)
-                    for pos in np.flatnonzero(live):
-                        o, r, term, trunc, info = eval_envs[due[pos]][name].step(actions[pos])
+                    playing = np.flatnonzero(live)
+                    results = envs.step([(due[pos], name, actions[pos]) for pos in playing])
+                    for pos, (o, r, term, trunc, info) in zip(playing, results, strict=True):
                         score[pos] += float(r)
                         steps[pos] += 1
                         active[pos] += bool(info.get("failure", {}).get("active", False))

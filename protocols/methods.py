@@ -283,10 +283,13 @@ def kernels(name: str) -> str:
 
 
 def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
-                 fused: bool | None = None, compiled: bool | None = None, **overrides):  # fmt: skip
+                 fused: bool | None = None, compiled: bool | None = None, device=None,
+                 **overrides):  # fmt: skip
     """A :class:`fffb.method.BatchedFFFB` of ``seeds`` for a batchable method (row i behaves as
     ``make(name, ..., seed=seeds[i], **overrides)``; ``fused`` (fffb.fused) and ``compiled``
-    (fffb.compiled), None: :func:`kernels`'s choice)."""
+    (fffb.compiled), None: :func:`kernels`'s choice; ``device``, None:
+    :func:`fffb.device.default_device`)."""
+    from fffb.device import default_device
     from fffb.method import BatchedFFFB
 
     spec = _spec(name)
@@ -301,7 +304,10 @@ def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
         compiled = choice == "compiled"
     if fused is None:
         fused = choice in ("fused", "compiled")
-    return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused, compiled=compiled)
+    if device is None:
+        device = default_device()
+    return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused, compiled=compiled,
+                       device=device)  # fmt: skip
 
 
 def register_variant(name: str, description: str, **fields: Any) -> MethodSpec:

@@ -197,17 +197,21 @@ def computation(spec: RunSpec) -> dict[str, Any]:
     of the seed-batched method (``fused``: :mod:`fffb.fused`, ``compiled``:
     :mod:`fffb.compiled`, or ``eager``; the same for a run alone and in a group of any size),
     ATen's CPU capability (SIMD width: AVX2 and AVX-512 round some functions differently),
-    MKL's code-path mode (:mod:`fffb.blas`) and the torch version. A seed's numbers depend on
-    these and on nothing else of the machine or the batch; ``spec.json`` records them per
-    session."""
-    from fffb import blas
+    MKL's code-path mode (:mod:`fffb.blas`) and the torch version, and for a seed-batched
+    method whose learner is on a GPU (:mod:`fffb.device`) that GPU and the CUDA version (a run
+    on the CPU records no device). A seed's numbers depend on these and on nothing else of the
+    machine or the batch; ``spec.json`` records them per session."""
+    from fffb import blas, device
 
-    return {
+    out = {
         "kernels": methods.kernels(spec.method),
         "cpu_capability": torch.backends.cpu.get_cpu_capability().lower(),
         "blas": blas.mode(),
         "torch": torch.__version__,
     }
+    if methods.batchable(spec.method):
+        out.update(device.describe(device.default_device()))
+    return out
 
 
 @dataclass(frozen=True)
@@ -363,7 +367,8 @@ def check_config(run_dir: Path, run: Resolved, recorded: dict[str, Any] | None =
             f"{what} was computed another way than this process would compute it "
             f"({_changes(old, run.computation)}); its numbers would not be this machine's. Run it "
             "where it was computed (for kernels: FFFB_KERNELS=eager, fused or compiled, or "
-            "--kernels), delete the run directory, or write to a new store (--out)."
+            "--kernels; for a GPU: --device), delete the run directory, or write to a new store "
+            "(--out)."
         )
 
 

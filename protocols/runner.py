@@ -14,7 +14,9 @@ seed (``protocols.batched.group_key``) are trained by one worker as one batch
 (:func:`protocols.batched.train_group`), each seed still written as its own run. A group is split
 into chunks of at most ``group_size`` seeds (default 32), and into at least as many chunks as
 there are workers when that many seeds are left, so every worker is busy. Other methods
-(baselines) always run one process per run.
+(baselines) always run one process per run. With ``env_workers`` K >= 1 (``fffb run
+--env-workers K``) each group's envs step in K processes of its own (:mod:`protocols.envpool`),
+to the same numbers: a sweep of W workers then runs W x (1 + K) processes.
 """
 
 from __future__ import annotations
@@ -202,6 +204,7 @@ def _execute_group(
     events: Any = None,
     imports: tuple[str, ...] = (),
     stop: Any = None,
+    env_workers: int = 0,
 ) -> list[dict[str, Any]]:
     """Worker body for a batch of runs (one group): train them together; never raise (a failure
     is recorded in every run of the batch that is not done). Runs another process is training are
@@ -216,12 +219,17 @@ def _execute_group(
         out = _busy(busy) + _skipped(finished)
         if mine:
             out += _train_batch([specs[i] for i in mine], [run_dirs[i] for i in mine], events,
-                                imports, stop)  # fmt: skip
+                                imports, stop, env_workers)  # fmt: skip
         return out
 
 
 def _train_batch(
-    specs: list[RunSpec], run_dirs: list[Path], events: Any, imports: tuple[str, ...], stop: Any
+    specs: list[RunSpec],
+    run_dirs: list[Path],
+    events: Any,
+    imports: tuple[str, ...],
+    stop: Any,
+    env_workers: int = 0,
 ) -> list[dict[str, Any]]:
     import torch
 
@@ -241,7 +249,8 @@ def _train_batch(
             (run_dir / store.ERROR).unlink(missing_ok=True)
         import_plugins(imports)
         results = train_group(specs, run_dirs, progress=progress,
-                              should_stop=None if stop is None else stop.is_set)  # fmt: skip
+                              should_stop=None if stop is None else stop.is_set,
+                              env_workers=env_workers)  # fmt: skip
         wall = time.perf_counter() - start
         return [_outcome(r, wall / len(results)) for r in results]
     except Exception as err:  # recorded, the sweep goes on
@@ -519,9 +528,14 @@ def run(
     progress: bool = True,
     batch: bool = True,
     group_size: int | None = None,
+    env_workers: int = 0,
 ) -> Summary:
     """Run every planned run that is not ``done`` yet (batched by group unless ``batch`` is
-    False; see the module docstring)."""
+    False; see the module docstring). ``env_workers``: each batched group's env processes
+    (0: its envs step in its worker's process; :func:`protocols.batched.train_group`)."""
+    from protocols.envpool import check_workers
+
+    check_workers(env_workers)  # before anything runs
     planned = list(planned)
     _refuse_stale(planned)
     todo = [p for p in planned if not store.is_done(p.run_dir)]
@@ -537,9 +551,9 @@ def run(
             n_workers = workers or os.cpu_count() or 1
             items = resumed_first(plan_groups(todo, n_workers, batch, group_size))
             if backend == "local":
-                results = _run_local(items, n_workers, prog, stop)
+                results = _run_local(items, n_workers, prog, stop, env_workers)
             elif backend == "ray":
-                results = _run_ray(items, address, prog)
+                results = _run_ray(items, address, prog, env_workers)
             else:
                 raise ValueError(f"unknown backend {backend!r}; valid: local, ray")
         for r in results:
@@ -578,12 +592,12 @@ def _refuse_stale(planned: list[PlannedRun]) -> None:
         raise StaleRunError(f"{len(stale)} stored run(s) are stale:\n" + "\n".join(stale))
 
 
-def _submit(submit, item: list[PlannedRun], events: Any, stop: Any = None):
+def _submit(submit, item: list[PlannedRun], events: Any, stop: Any = None, env_workers: int = 0):
     if not _is_group(item):
         p = item[0]
         return submit(_execute, p.spec, p.run_dir, events, p.imports, stop)
     return submit(_execute_group, [p.spec for p in item], [p.run_dir for p in item], events,
-                  item[0].imports, stop)  # fmt: skip
+                  item[0].imports, stop, env_workers)  # fmt: skip
 
 
 def _is_group(item: list[PlannedRun]) -> bool:
@@ -640,7 +654,11 @@ def _worker_init(parent: int) -> None:
 
 
 def _run_local(
-    items: list[list[PlannedRun]], workers: int, prog: _Progress, stop: Any = None
+    items: list[list[PlannedRun]],
+    workers: int,
+    prog: _Progress,
+    stop: Any = None,
+    env_workers: int = 0,
 ) -> list[dict]:
     """Run ``items`` on a local process pool. Once ``stop()`` is True, the workers are told to
     stop at their runs' next episode boundary and items not started yet are left out (reported
@@ -659,7 +677,8 @@ def _run_local(
             initializer=_worker_init,
             initargs=(os.getpid(),),
         ) as pool:
-            futures = {_submit(pool.submit, item, events, stop_event): item for item in items}
+            futures = {_submit(pool.submit, item, events, stop_event, env_workers): item
+                       for item in items}  # fmt: skip
             pending = set(futures)
             while pending:
                 finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -681,7 +700,9 @@ def _run_local(
     return results
 
 
-def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress) -> list[dict]:
+def _run_ray(
+    items: list[list[PlannedRun]], address: str | None, prog: _Progress, env_workers: int = 0
+) -> list[dict]:
     try:
         import ray
         from ray.util.queue import Queue
@@ -700,7 +721,9 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
             runtime_env={
                 "env_vars": {
                     "MUJOCO_GL": "disable",
-                    **{k: os.environ[k] for k in ("FFFB_KERNELS",) if k in os.environ},
+                    **{
+                        k: os.environ[k] for k in ("FFFB_KERNELS", "FFFB_DEVICE") if k in os.environ
+                    },
                 }
             },
         )
@@ -713,12 +736,12 @@ def _run_ray(items: list[list[PlannedRun]], address: str | None, prog: _Progress
         here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
         events = Queue(actor_options={"scheduling_strategy": here})
         single = ray.remote(num_cpus=1)(_execute)
-        group = ray.remote(num_cpus=1)(_execute_group)
+        group = ray.remote(num_cpus=1 + env_workers)(_execute_group)  # its env processes too
 
         def submit(fn, *args):
             return (group if fn is _execute_group else single).remote(*args)
 
-        pending = [_submit(submit, item, events) for item in items]
+        pending = [_submit(submit, item, events, None, env_workers) for item in items]
         results = []
         while pending:
             finished, pending = ray.wait(pending, num_returns=1, timeout=0.2)

@@ -109,6 +109,7 @@ def train_run(
     progress: Callable[[dict[str, Any]], None] | None = None,
     stop_after: int | None = None,
     should_stop: Callable[[], bool] | None = None,
+    env_workers: int = 0,
 ) -> RunResult:
     """Train ``spec`` online and write it to ``out`` (the run directory).
 
@@ -122,7 +123,9 @@ def train_run(
 
     A method with a seed-batched implementation (the method and its ablations) is trained as a
     group of one seed by :func:`protocols.batched.train_group`: the same code and kernels as in
-    any sweep, so a seed's numbers are the same alone and batched.
+    any sweep, so a seed's numbers are the same alone and batched. ``env_workers`` (K >= 1: its
+    envs step in K worker processes, to the same numbers) is passed to it; a method without a
+    seed-batched implementation steps its envs in this process whatever it is.
     """
     out = run_mod.open_run(out, spec)
     if store.is_done(out):
@@ -133,7 +136,7 @@ def train_run(
 
         each = None if progress is None else (lambda _i, row: progress(row))
         return train_group([spec], [out], progress=each, stop_after=stop_after,
-                           should_stop=should_stop)[0]  # fmt: skip
+                           should_stop=should_stop, env_workers=env_workers)[0]  # fmt: skip
     torch.set_num_threads(1)
     run = run_mod.resolve(spec)
     checkpoint = run_mod.resume_point(out, run)  # before anything is built: a stale run fails

@@ -2,13 +2,16 @@
 ms per seed-step of each kernel choice at N = 1, 8, 15, 30 seeds, in one process, interleaved,
 and each row's throughput as a ratio to the eager single-seed step.
 
-Run: PYTHONPATH=. python tests/benchmarks/learner_speed.py [--pause PID,PID,...]
+Run: PYTHONPATH=. python tests/benchmarks/learner_speed.py [--pause PID,PID,...] [--device cuda]
 
 Every path is warmed up first (``compiled`` compiles: minutes on a fresh machine, and again for
 each new seed count), then each is timed twice, interleaved; a row is the better of its two
 means (the mean counts the steps that measure the diagnostics, every
 ``fffb.method.DIAGNOSE_EVERY``-th, which take the eager code). ``--pause`` stops the given
 processes (SIGSTOP) while timing and resumes them (SIGCONT) after, e.g. a training run beside.
+``--device cuda`` times the learner on that device instead (eager and fused at N = 1, 8, 30;
+``fffb.device``), beside the CPU's eager single-seed step that every ratio is taken to; each
+step ends with its actions copied to the CPU, so a GPU step is timed to its end.
 """
 
 import argparse
@@ -24,12 +27,15 @@ from fffb.method import BatchedFFFB
 
 CASES = [(1, "eager"), (1, "fused"), (1, "compiled"), (8, "fused"), (8, "compiled"),
          (15, "fused"), (15, "compiled"), (30, "fused"), (30, "compiled")]  # fmt: skip
+DEVICE_CASES = [(1, "eager"), (1, "fused"), (8, "eager"), (8, "fused"), (30, "eager"),
+                (30, "fused")]  # fmt: skip
 ROUNDS = {1: 200, 8: 60, 15: 40, 30: 40}
 
 
-def stepper(n: int, kernels: str):
+def stepper(n: int, kernels: str, device: str = "cpu"):
     core = BatchedFFFB(5, np.array([-1.0]), np.array([1.0]), list(range(n)),
-                       fused=kernels != "eager", compiled=kernels == "compiled")  # fmt: skip
+                       fused=kernels != "eager", compiled=kernels == "compiled",
+                       device=device)  # fmt: skip
     rng = np.random.default_rng(0)
     state = {"obs": rng.normal(size=(n, 5)).astype(np.float32)}
 
@@ -46,12 +52,17 @@ def stepper(n: int, kernels: str):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pause", default="", help="PIDs to stop while timing, comma-separated")
+    parser.add_argument("--device", default="cpu", help="time the learner there (e.g. cuda)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     pids = [int(p) for p in args.pause.split(",") if p]
+    if args.device == "cpu":
+        cases = [(n, k, "cpu") for n, k in CASES]
+    else:
+        cases = [(1, "eager", "cpu")] + [(n, k, args.device) for n, k in DEVICE_CASES]
     steppers = {}
     start = time.time()
-    for case in CASES:
+    for case in cases:
         steppers[case] = step = stepper(*case)
         for _ in range(25):  # a diagnostics step, and the compile
             step()
@@ -78,12 +89,12 @@ def main(argv=None) -> int:
     finally:
         for pid in pids:
             os.kill(pid, signal.SIGCONT)
-    base = min(means[(1, "eager")])
-    print("| seeds N | kernels | ms per step | ms per seed-step | x eager single seed |")
-    print("| --- | --- | --- | --- | --- |")
-    for (n, kernels), values in means.items():
+    base = min(means[(1, "eager", "cpu")])
+    print("| seeds N | kernels | device | ms per step | ms per seed-step | x eager single seed |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for (n, kernels, device), values in means.items():
         mean = min(values)
-        print(f"| {n} | {kernels} | {mean * 1e3:.1f} | {mean * 1e3 / n:.2f} | "
+        print(f"| {n} | {kernels} | {device} | {mean * 1e3:.1f} | {mean * 1e3 / n:.2f} | "
               f"{base / (mean / n):.2f} |")  # fmt: skip
     return 0
 
