@@ -2,7 +2,8 @@
 in one batch (env stepping, acting and the online update of every seed, episode resets included)
 with each kernel choice (eager, fused, compiled), and the unbatched single-seed loop (FFFBAgent +
 one env, eager: the agent the registry's ``methods.make`` builds; ``fffb train`` runs a seed as a
-group of one, the ``N=1 fused`` row), all in the same benchmark run.
+group of one, the ``N=1 fused`` row), all in the same benchmark run. Where CUDA is present, the
+learner on the GPU too (``cuda`` rows, ``fffb.device``; the envs stay in this process).
 
 Run: PYTHONPATH=. python -m pytest tests/benchmarks/test_batched_speed.py --benchmark-only -s
 The last test prints the table (ms per seed-step, and each row's throughput ratio to the
@@ -20,11 +21,11 @@ RESULTS: dict[str, tuple[int, float]] = {}  # name -> (seeds, mean seconds per s
 ROUNDS = {1: 100, 8: 40, 15: 20, 30: 20}
 
 
-def _batched_stepper(n: int, kernels: str = "eager"):
+def _batched_stepper(n: int, kernels: str = "eager", device: str = "cpu"):
     envs = [tasks.make("cartpole-bullet") for _ in range(n)]
     core = methods.make_batched("fffb", envs[0].observation_space, envs[0].action_space,
                                 list(range(n)), fused=kernels != "eager",
-                                compiled=kernels == "compiled")  # fmt: skip
+                                compiled=kernels == "compiled", device=device)  # fmt: skip
     obs = [env.reset(seed=i)[0] for i, env in enumerate(envs)]
 
     def step():
@@ -104,13 +105,31 @@ def test_batched(benchmark, n, kernels):
     benchmark.extra_info["seed_steps_per_s"] = n / benchmark.stats.stats.mean
 
 
+CUDA_CASES = [(1, "eager"), (1, "fused"), (8, "fused"), (30, "eager"), (30, "fused")]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
+@pytest.mark.parametrize(("n", "kernels"), CUDA_CASES)
+def test_batched_cuda(benchmark, n, kernels):
+    """The learner on the GPU (``device="cuda"``); the step ends with its actions and metrics
+    copied to the CPU, so it is timed to its end."""
+    torch.set_num_threads(1)
+    step = _batched_stepper(n, kernels, device="cuda")
+    for _ in range(3):
+        step()
+    metrics = benchmark.pedantic(step, rounds=ROUNDS[n], iterations=1, warmup_rounds=2)
+    assert np.isfinite(metrics["loss_all"]).all()
+    RESULTS[f"N={n} {kernels} cuda"] = (n, benchmark.stats.stats.mean)
+    benchmark.extra_info["seed_steps_per_s"] = n / benchmark.stats.stats.mean
+
+
 def test_report_ratio(benchmark):
     """Print steps/s per seed and the throughput ratio (seed-steps/s) to the unbatched loop."""
     benchmark.pedantic(lambda: None, rounds=1, iterations=1)
     if "unbatched" not in RESULTS:
         pytest.skip("run the whole file")
     base = 1.0 / RESULTS["unbatched"][1]
-    print("\nname            ms/step   ms/seed-step   seed-steps/s   x unbatched")
+    print("\nname                 ms/step   ms/seed-step   seed-steps/s   x unbatched")
     for name, (n, mean) in RESULTS.items():
-        print(f"{name:14s} {mean * 1e3:8.1f}   {mean * 1e3 / n:12.2f}   {n / mean:12.1f}"
+        print(f"{name:19s} {mean * 1e3:8.1f}   {mean * 1e3 / n:12.2f}   {n / mean:12.1f}"
               f"   {n / mean / base:10.2f}")  # fmt: skip
