@@ -46,7 +46,10 @@ def _sensitivity(protocol: str, long: bool) -> Callable[[Path], str]:
     return build
 
 
-def _snake(protocol: str, what: str) -> Callable[[Path], str]:
+def _section(protocol: str, what: str) -> Callable[[Path], str]:
+    """A protocol's tables of runs (``runs``, ``per-run``) or of its policies under each failure
+    (``policies-protocol``: the protocol's own evaluations; ``policies``: ``fffb eval``'s)."""
+
     def build(root: Path) -> str:
         from reports import policies
         from reports.data import load_section
@@ -122,11 +125,12 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
             "fffb-tau-0.1 seed 5": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed5-ep266",
         }
     ),
-    "paper-snake-runs": _snake("paper-snake", "runs"),
-    "paper-snake-policies": _snake("paper-snake", "policies"),
-    "paper-snake-per-run": _snake("paper-snake", "per-run"),
-    "snake-drift-runs": _snake("snake-drift", "runs"),
-    "snake-drift-policies": _snake("snake-drift", "policies-protocol"),
+    "paper-cartpole-policies": _section("paper-cartpole", "policies-protocol"),
+    "paper-snake-runs": _section("paper-snake", "runs"),
+    "paper-snake-policies": _section("paper-snake", "policies"),
+    "paper-snake-per-run": _section("paper-snake", "per-run"),
+    "snake-drift-runs": _section("snake-drift", "runs"),
+    "snake-drift-policies": _section("snake-drift", "policies-protocol"),
 }
 
 
