@@ -116,8 +116,10 @@ def test_a_cpu_run_records_no_device(monkeypatch):
     assert set(run_mod.computation(spec)) == {"kernels", "cpu_capability", "blas", "torch"}
 
 
-def test_the_cli_refuses_a_bad_device(tmp_path, capsys):
+def test_the_cli_refuses_a_bad_device(tmp_path, capsys, monkeypatch):
     from fffb.cli import main
+
+    monkeypatch.setenv("FFFB_DEVICE", "cpu")  # main() sets it for its workers: restored after
 
     args = ["train", "--task", "cartpole-bullet", "--episodes", "1", "--out", str(tmp_path)]
     assert main([*args, "--device", "tpu"]) == 2
