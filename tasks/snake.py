@@ -81,13 +81,21 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
-import pybullet
 from gymnasium import spaces
-from pybullet_utils import bullet_client
 
 from tasks.registry import SuccessRule, TaskSpec, register
 
 __all__ = ["N_JOINTS", "SNAKE_LABELS", "SNAKE_PRESETS", "SnakeEnv", "make_snake"]
+
+
+def _pybullet():
+    """pybullet and its client class, imported when a snake is first built, so that the task
+    registry (every other task) loads on a machine without pybullet."""
+    import pybullet
+    from pybullet_utils import bullet_client
+
+    return pybullet, bullet_client
+
 
 N_JOINTS = 8
 N_SEGMENTS = N_JOINTS + 1
@@ -202,7 +210,8 @@ class SnakeEnv(gym.Env):
         self.action_space = spaces.Box(-10.0, 10.0, (N_JOINTS,), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (len(SNAKE_LABELS),), np.float32)
 
-        self._client: bullet_client.BulletClient | None = None
+        self._client: Any = None  # a pybullet_utils BulletClient, from the first reset
+        self._pb: Any = None  # the pybullet module, from the first reset
         self._body = -1
         self._joints = list(range(N_JOINTS))
         self._links = list(range(N_JOINTS))  # pybullet links 0..7 = segments 1..8
@@ -219,8 +228,9 @@ class SnakeEnv(gym.Env):
 
     def _build(self) -> None:
         if self._client is None:
-            self._client = bullet_client.BulletClient(pybullet.DIRECT)
-        c = self._client
+            self._pb, bullet_client = _pybullet()
+            self._client = bullet_client.BulletClient(self._pb.DIRECT)
+        pybullet, c = self._pb, self._client
         c.resetSimulation()
         c.setGravity(0, 0, 0)  # planar model: the casters carry the weight (module docstring)
         c.setPhysicsEngineParameter(
@@ -298,7 +308,7 @@ class SnakeEnv(gym.Env):
             if asym != 0.0:  # skidding toward the segment's left (+) costs (1 + asym)
                 fl *= 1.0 + asym if v_lateral > 0.0 else 1.0 - asym
             force = [fa * ex - fl * ey, fa * ey + fl * ex, 0.0]
-            c.applyExternalForce(body, index, force, p, pybullet.WORLD_FRAME)
+            c.applyExternalForce(body, index, force, p, self._pb.WORLD_FRAME)
 
     def _head_xy(self) -> tuple[float, float]:
         p = self._client.getLinkState(self._body, self._links[-1])[0]
@@ -355,7 +365,7 @@ class SnakeEnv(gym.Env):
             tau = gain * (theta_ref - (theta + self._offset)) - self.damping * theta_dot
             tau = np.clip(tau, -self.tau_max, self.tau_max)
             c.setJointMotorControlArray(
-                self._body, self._joints, pybullet.TORQUE_CONTROL, forces=tau.tolist()
+                self._body, self._joints, self._pb.TORQUE_CONTROL, forces=tau.tolist()
             )
             self._apply_casters()
             c.stepSimulation()
@@ -437,7 +447,7 @@ class SnakeEnv(gym.Env):
         if self._client is not None:
             try:
                 self._client.disconnect()
-            except pybullet.error:
+            except self._pb.error:
                 pass
             self._client = None
 

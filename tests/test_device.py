@@ -4,7 +4,9 @@ This machine has no GPU, so the placement is tested on the CPU with torch's defa
 to ``meta``: every tensor the learner makes without naming its device lands there, and the first
 operation that meets it and a CPU tensor raises. A learner that computes the same numbers with
 the default device moved away names the device of every tensor it makes, which is what a GPU
-learner needs (where a CUDA device is present, the tests at the end run the learner there).
+learner needs (where a CUDA device is present, the tests at the end run the learner there; the
+module imports only ``fffb`` at the top, so on a GPU machine without the simulators
+``pytest tests/test_device.py -k cuda`` runs them).
 """
 
 import numpy as np
@@ -14,8 +16,6 @@ import torch
 from fffb import device as device_mod
 from fffb.config import FFFBConfig
 from fffb.method import BatchedFFFB
-from protocols import run as run_mod
-from protocols.run import RunSpec
 
 SMALL = {"hidden_sizes": (16, 16, 16), "esn_units": 12, "latent_size": 3}
 CONFIGS = {
@@ -111,6 +111,9 @@ def test_the_compiled_program_refuses_another_device():
 def test_a_cpu_run_records_no_device(monkeypatch):
     """CPU runs keep the computation they recorded before devices existed (a store's runs stay
     resumable); only another device is part of it."""
+    from protocols import run as run_mod
+    from protocols.run import RunSpec
+
     monkeypatch.setenv("FFFB_DEVICE", "cpu")
     spec = RunSpec(task="cartpole-bullet", method="fffb", seed=0, episodes=1)
     assert set(run_mod.computation(spec)) == {"kernels", "cpu_capability", "blas", "torch"}

@@ -181,3 +181,20 @@ def test_cli_unknown_task_exit_2():
     out = run_cli("tasks", "cartpole")
     assert out.returncode == 2
     assert "unknown task 'cartpole'" in out.stderr and "cartpole-bullet" in out.stderr
+
+
+def test_the_registry_loads_without_pybullet():
+    """Every task but pybullet's is usable where pybullet is not installed (e.g. a GPU machine
+    that runs the MuJoCo cart-pole): the snake imports it when it first builds a body."""
+    code = (
+        "import sys\n"
+        "sys.modules['pybullet'] = sys.modules['pybullet_envs_gymnasium'] = None\n"
+        "import tasks, protocols.run\n"
+        "env = tasks.make('cartpole-mujoco')\n"
+        "env.reset(seed=0)\n"
+        "env.step(env.action_space.sample())\n"
+        "print(len(tasks.names()))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.split()[-1]) > 10
