@@ -119,10 +119,14 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "late-collapse-tau-0.1-seed5": _steps(
         "sensitivity-cartpole-avx2-fffb-tau-0.1-seed5-ep263-268", obs=(0,)
     ),
+    "late-collapse-tau-0.1-seed0": _steps(
+        "sensitivity-cartpole-avx2-fffb-tau-0.1-seed0-ep116-122", obs=(0,)
+    ),
     "probe-avx2": _probes(
         {
             "fffb-tau-0.1 seed 2": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed2-ep248",
             "fffb-tau-0.1 seed 5": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed5-ep266",
+            "fffb-tau-0.1 seed 0": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed0-ep119",
         }
     ),
     "paper-cartpole-policies": _section("paper-cartpole", "policies-protocol"),
