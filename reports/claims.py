@@ -26,7 +26,15 @@ from reports import _rliable, metrics
 from reports.data import Section, curves
 from reports.tables import final_evals, paired
 
-__all__ = ["METRICS", "NotEvaluable", "claims_table", "describe_bounds", "measure", "verdict"]
+__all__ = [
+    "METRICS",
+    "NotEvaluable",
+    "caveat",
+    "claims_table",
+    "describe_bounds",
+    "measure",
+    "verdict",
+]
 
 REPRODUCED, NOT_REPRODUCED, NOT_EVALUABLE = "reproduced", "not reproduced", "not evaluable"
 
@@ -180,6 +188,45 @@ def _not_obvious_failure_rate(section: Section, claim: dict[str, Any]) -> float:
     return float((~judged.astype(bool)).mean())
 
 
+#: the metrics that compare a policy's score under a failure with its reference score, and the
+#: policies each compares (None: the claim's ``policy``, by default ``composed``)
+_AGAINST_REFERENCE: dict[str, tuple[str, ...] | None] = {
+    "robustness": None,
+    "change": None,
+    "ff_minus_fb_robustness": ("ff", "fb"),
+    "ff_minus_fb_change": ("ff", "fb"),
+}
+
+
+def caveat(section: Section, claim: dict[str, Any]) -> str:
+    """A note on a measured claim that compares a policy under a failure with its reference score
+    (``_AGAINST_REFERENCE``) where that policy fails without the failure too: its mean reference
+    score at the final evaluation below the task's obvious-failure bound (the success rule's
+    second reading). Such a number compares failures (a policy that falls at once "keeps" all
+    of its score); the verdict stands, as the claim was declared, and the note says so."""
+    name = claim.get("metric")
+    if name not in _AGAINST_REFERENCE:
+        return ""
+    bounds = [
+        rule.obvious_failure_below
+        for task in _runs(section, claim)["task"].unique()
+        if (rule := section.rules.get(task)) is not None and rule.obvious_failure_below is not None
+    ]
+    if not bounds:
+        return ""
+    reference = claim.get("relative_to") or "none"
+    notes = []
+    for policy in _AGAINST_REFERENCE[name] or (claim.get("policy") or "composed",):
+        score = float(_pairs(section, claim, policy)["ref"].mean())
+        if score < min(bounds):
+            notes.append(
+                f"policy {policy}'s score under {reference!r} ({score:.1f}) is below the task's "
+                f"obvious-failure bound ({min(bounds):g}): it fails without the failure too, so "
+                "this compares failures"
+            )
+    return "; ".join(notes)
+
+
 METRICS: dict[str, Callable[[Section, dict[str, Any]], float]] = {
     "runs_done": lambda s, c: float(len(_runs(s, c))),
     "successes": lambda s, c: float(len(_successes(s, c))),
@@ -240,7 +287,7 @@ def _scope(claim: dict[str, Any]) -> str:
 
 def claims_table(section: Section) -> pd.DataFrame:
     """One row per claim: ``metric, scope, description, paper, expected, measured, verdict,
-    reason``."""
+    reason`` (why it is not evaluable, or a measured claim's :func:`caveat`)."""
     rows = []
     for claim in section.expect:
         row = {
@@ -256,6 +303,7 @@ def claims_table(section: Section) -> pd.DataFrame:
         try:
             row["measured"] = measure(section, claim)
             row["verdict"] = verdict(row["measured"], claim)
+            row["reason"] = caveat(section, claim)
         except NotEvaluable as err:
             row["reason"] = str(err)
         rows.append(row)

@@ -532,3 +532,25 @@ def test_html_renders_in_chromium(built, tmp_path):
     # colour from the figures (the success band is blue), not just black text on white
     blue = (pixels[..., 2] > 150) & (pixels[..., 0] < 120)
     assert blue.sum() > 500
+
+
+def test_a_robustness_claim_on_a_policy_that_fails_clean_says_so(tmp_path, monkeypatch):
+    """A claim that compares a policy under a failure with its clean score keeps its verdict, but
+    where the policy fails clean too (below the task's obvious-failure bound) the table says the
+    number compares failures."""
+    expect = [
+        {"metric": "ff_minus_fb_robustness", "failure": "occlusion-x", "at_least": 0.05},
+        {"metric": "change", "policy": "fb", "failure": "occlusion-x", "at_least": -1000},
+    ]
+    clean = claims.claims_table(load_section(make_store(tmp_path / "clean", expect=expect)))
+    assert clean["reason"].tolist() == ["", ""]
+    monkeypatch.setitem(FINAL, "ff", dict.fromkeys(FINAL["ff"], 20))
+    table = claims.claims_table(load_section(make_store(tmp_path / "failing", expect=expect)))
+    assert table["verdict"].tolist() == ["reproduced", "reproduced"]  # the verdict stands
+    assert table["measured"].iloc[0] == pytest.approx(1.0 - 401 / 2001)  # ff 1.0, fb 0.2
+    assert (
+        "policy ff's score under 'none' (20.5) is below the task's obvious-failure bound (500)"
+        in (table["reason"].iloc[0])
+    )
+    assert "policy fb" not in table["reason"].iloc[0]
+    assert table["reason"].iloc[1] == ""  # fb balances clean
