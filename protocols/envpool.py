@@ -163,11 +163,7 @@ class LocalEnvs(EnvSet):
     def close_run(self, run: int) -> None:
         if not self.closed[run]:
             self.closed[run] = True
-            if self.train[run] is None:
-                for env in self.evals[run].values():
-                    env.close()
-            else:
-                run_mod.close_envs(self.train[run], self.evals[run])
+            run_mod.close_envs(self.train[run], self.evals[run])
 
     def close(self) -> None:
         for run in range(len(self.train)):

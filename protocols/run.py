@@ -255,8 +255,10 @@ def make_eval_envs(spec: RunSpec) -> dict[str, Any]:
 
 
 def close_envs(env, eval_envs: Mapping[str, Any]) -> None:
-    """Close a run's training env and its evaluation envs."""
-    env.close()
+    """Close a run's training env (None: a caller with evaluation envs only) and its evaluation
+    envs."""
+    if env is not None:
+        env.close()
     for eval_env in eval_envs.values():
         eval_env.close()
 

@@ -85,41 +85,32 @@ def test_unbatched_single_seed(benchmark):
 CASES = [(1, "eager"), (8, "eager"), (30, "eager"), (1, "fused"), (8, "fused"), (15, "fused"),
          (30, "fused"), (1, "compiled"), (8, "compiled"), (15, "compiled"),
          (30, "compiled")]  # fmt: skip
+_no_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
+#: the learner on the GPU (device "cuda"; the step ends with its actions and metrics copied to
+#: the CPU, so it is timed to its end)
+CUDA_CASES = [(1, "eager"), (1, "fused"), (8, "fused"), (30, "eager"), (30, "fused")]
+DEVICE_CASES = [(n, k, "cpu") for n, k in CASES] + [
+    pytest.param(n, k, "cuda", marks=_no_cuda) for n, k in CUDA_CASES
+]
 
 
-@pytest.mark.parametrize(("n", "kernels"), CASES)
-def test_batched(benchmark, n, kernels):
+@pytest.mark.parametrize(("n", "kernels", "device"), DEVICE_CASES)
+def test_batched(benchmark, n, kernels, device):
     """kernels: ``eager``, ``fused`` (fffb.fused's two compiled kernels: what protocols.batched
     uses by default, for one seed too) or ``compiled`` (fffb.compiled, the update as one
     program; its first call compiles, minutes on a fresh machine, and a new seed count may compile
     again). Rounds are whole multiples of
     the diagnostics period (fffb.method.DIAGNOSE_EVERY: those steps take the eager code)."""
     torch.set_num_threads(1)
-    step = _batched_stepper(n, kernels)
+    step = _batched_stepper(n, kernels, device)
     for _ in range(3):  # the first fused or compiled call compiles
         step()
     metrics = benchmark.pedantic(step, rounds=ROUNDS[n], iterations=1, warmup_rounds=2)
     assert np.isfinite(metrics["loss_all"]).all()
-    RESULTS[f"N={n} {kernels}"] = (n, benchmark.stats.stats.mean)
+    RESULTS[f"N={n} {kernels}" + ("" if device == "cpu" else f" {device}")] = (
+        n, benchmark.stats.stats.mean
+    )  # fmt: skip
     benchmark.extra_info["steps_per_s_per_seed"] = 1.0 / benchmark.stats.stats.mean
-    benchmark.extra_info["seed_steps_per_s"] = n / benchmark.stats.stats.mean
-
-
-CUDA_CASES = [(1, "eager"), (1, "fused"), (8, "fused"), (30, "eager"), (30, "fused")]
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
-@pytest.mark.parametrize(("n", "kernels"), CUDA_CASES)
-def test_batched_cuda(benchmark, n, kernels):
-    """The learner on the GPU (``device="cuda"``); the step ends with its actions and metrics
-    copied to the CPU, so it is timed to its end."""
-    torch.set_num_threads(1)
-    step = _batched_stepper(n, kernels, device="cuda")
-    for _ in range(3):
-        step()
-    metrics = benchmark.pedantic(step, rounds=ROUNDS[n], iterations=1, warmup_rounds=2)
-    assert np.isfinite(metrics["loss_all"]).all()
-    RESULTS[f"N={n} {kernels} cuda"] = (n, benchmark.stats.stats.mean)
     benchmark.extra_info["seed_steps_per_s"] = n / benchmark.stats.stats.mean
 
 
