@@ -17,10 +17,10 @@ indexed over the flat row.
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
 single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
 seed's generator before the program runs with the degrees of freedom the eager code would use;
-the program re-expresses them through its own heads (the Gamma draw's implicit-reparameterisation
-gradient, :class:`_Gamma`). Steps that measure the gradient diagnostics (every
-:data:`fffb.method.DIAGNOSE_EVERY`-th) and seeds that wait (``live``) take the eager path, which
-shares every state tensor.
+the program re-expresses them through its own heads (the Gamma draw's
+implicit-reparameterisation gradient, :func:`fffb.distributions.standard_t_from`). Steps that
+measure the gradient diagnostics (every :data:`fffb.method.DIAGNOSE_EVERY`-th) and seeds that
+wait (``live``) take the eager path, which shares every state tensor.
 
 It is the same math as the eager code, in another order of rounding: the compiler contracts
 multiply-adds and sums in its own order, so a run computed here differs from the eager one at
@@ -41,37 +41,9 @@ from fffb import distributions as dist
 from fffb import invariant
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
-from fffb.method import BatchedParts, column
+from fffb.method import BatchedParts, column, draw_t
 
 __all__ = ["CompiledStep"]
-
-
-class _Gamma(torch.autograd.Function):
-    """A Gamma(alpha) draw made outside the program, with its implicit-reparameterisation
-    gradient d sample / d alpha (``torch._standard_gamma_grad``, computed with the draw: the
-    operator has no compiled form)."""
-
-    @staticmethod
-    def forward(alpha: torch.Tensor, sample: torch.Tensor, dsample: torch.Tensor) -> torch.Tensor:
-        return sample.clone()
-
-    @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        ctx.save_for_backward(inputs[2])
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (dsample,) = ctx.saved_tensors
-        return grad * dsample, None, None
-
-
-def _standard_t(df: torch.Tensor, draws) -> torch.Tensor:
-    """:func:`fffb.distributions.standard_t` from its draws (x ~ N(0, 1), gamma ~ Gamma(df / 2)
-    and d gamma / d alpha), differentiable in df as there."""
-    normal, gamma, dgamma = draws
-    df = df.expand(normal.shape)
-    g = 2.0 * _Gamma.apply(0.5 * df, gamma, dgamma)
-    return normal * torch.rsqrt(g / df)
 
 
 def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
@@ -185,12 +157,12 @@ def _update(core, st: dict, inp: dict) -> dict:
         hs_feat = inp["hs_feat"]
         q = parts.student_t("encoder", torch.cat([s, hs_feat], dim=-1))
         p = parts.student_t("prior", hs_feat)
-        z = q.loc + q.scale * _standard_t(q.df, inp["z_draws"])
+        z = q.loc + q.scale * dist.standard_t_from(q.df, *inp["z_draws"])
         kl_z = (dist.log_prob(q, z) - dist.log_prob(p, z)).mean(1, keepdim=True)
         z_next = parts.dynamics(z, a_cut.expand(n, k, act_size))
         nll_obs = -dist.log_prob(parts.student_t("decoder", z_next), s1).mean(1, keepdim=True)
         if beta_a:
-            a_s = fb.loc + fb.scale * _standard_t(fb.df, inp["a_draws"])
+            a_s = fb.loc + fb.scale * dist.standard_t_from(fb.df, *inp["a_draws"])
             reg_a = -dist.log_prob(ff, a_s).mean(1, keepdim=True)
         else:
             reg_a = torch.zeros(n, 1)
@@ -331,21 +303,6 @@ def _program(core):
     return _PROGRAMS[key]
 
 
-def _draws(d, k: int, gens, rows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The draws of ``fffb.method._rsample`` (x ~ N(0, 1), gamma ~ Gamma(df / 2)) per seed, from
-    each seed's generator in the eager code's order, and d gamma / d alpha, as [N, k, D]."""
-    n, _, size = d.loc.shape
-    normal, gamma = torch.ones(n, k, size), torch.ones(n, k, size)
-    alpha = (0.5 * d.df).expand(n, k, size)
-    for i in rows:
-        gen = gens[i]
-        normal[i] = torch.randn((k, 1, size), generator=gen).reshape(k, size)
-        gamma[i] = torch._standard_gamma(alpha[i].reshape(k, 1, size), generator=gen).reshape(
-            k, size
-        )
-    return normal, gamma, torch._standard_gamma_grad(alpha.contiguous(), gamma)
-
-
 class CompiledStep:
     """``BatchedFFFB._observe`` through the compiled program (see the module docstring): builds
     the program's inputs from the core's state, runs it, and finishes the step as the eager
@@ -376,7 +333,7 @@ class CompiledStep:
         with torch.no_grad():
             hs_feat = parts.features(last["hs"])
             q = parts.student_t("encoder", torch.cat([s, hs_feat], dim=-1))
-            z_draws = _draws(q, cfg.mc_samples, core.gens, rows)
+            z_draws = draw_t(q, cfg.mc_samples, core.gens, rows)
             inp = {"s": s, "s1": s1, "reward": reward, "terminated": terminated,
                    "tau": tau64.float()[:, None], "tau64": tau64, "a": last["a"],
                    "branch": last["branch"], "y_fb": last["y_fb"], "y_ff": last["y_ff"],
@@ -390,7 +347,7 @@ class CompiledStep:
                    "base": dict(core.base)}  # fmt: skip
             if cfg.regularizer and cfg.beta_a:
                 fb = parts.student_t("fb", s)
-                inp["a_draws"] = _draws(fb, cfg.mc_samples, core.gens, rows)
+                inp["a_draws"] = draw_t(fb, cfg.mc_samples, core.gens, rows)
             st = self._state()
             out = _run(_program(core), st, inp)
         core.temperature.update(out["delta"][:, 0])

@@ -22,6 +22,8 @@ __all__ = [
     "mixture_ratio",
     "rsample",
     "standard_t",
+    "standard_t_draws",
+    "standard_t_from",
     "student_t",
 ]
 
@@ -56,6 +58,50 @@ def standard_t(
     x = torch.randn(shape, generator=generator, device=generator.device)
     g = 2.0 * torch._standard_gamma(0.5 * df, generator=generator)
     return x * torch.rsqrt(g / df)
+
+
+def standard_t_draws(
+    df: torch.Tensor, shape: torch.Size | tuple[int, ...], generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The draws of :func:`standard_t` (x ~ N(0, 1), then gamma ~ Gamma(df / 2), from
+    ``generator`` in that order), without the transform and without a gradient."""
+    with torch.no_grad():
+        alpha = 0.5 * df.expand(shape)
+        x = torch.randn(shape, generator=generator, device=generator.device)
+        return x, torch._standard_gamma(alpha, generator=generator)
+
+
+class _Gamma(torch.autograd.Function):
+    """A Gamma(alpha) draw made beforehand, with its implicit-reparameterisation gradient
+    d sample / d alpha given (what ``torch._standard_gamma``'s backward computes from its draw;
+    the operator has no compiled form, so :mod:`fffb.compiled` gets it from outside its
+    program). In the form with ``setup_context``, which ``torch.func`` transforms require."""
+
+    @staticmethod
+    def forward(alpha: torch.Tensor, sample: torch.Tensor, dsample: torch.Tensor) -> torch.Tensor:
+        return sample.clone()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[2])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (dsample,) = ctx.saved_tensors
+        return grad * dsample, None, None
+
+
+def standard_t_from(
+    df: torch.Tensor, x: torch.Tensor, gamma: torch.Tensor, dgamma: torch.Tensor | None = None
+) -> torch.Tensor:
+    """:func:`standard_t` from its draws (:func:`standard_t_draws`; stacked, one seed's draws
+    per row), element by element the same arithmetic, so a batch of seeds' draws transformed at
+    once gives each seed the values of its own :func:`standard_t`. With ``dgamma`` (d gamma /
+    d alpha at alpha = df / 2, ``torch._standard_gamma_grad``) differentiable in df as there."""
+    df = df.expand(x.shape)
+    if dgamma is not None:
+        gamma = _Gamma.apply(0.5 * df, gamma, dgamma)
+    return x * torch.rsqrt(2.0 * gamma / df)
 
 
 def rsample(dist: StudentT, n: int, generator: torch.Generator) -> torch.Tensor:

@@ -40,7 +40,7 @@ from fffb.networks import (
 from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
-__all__ = ["BatchedFFFB", "BatchedParts", "FFFBAgent", "column"]
+__all__ = ["BatchedFFFB", "BatchedParts", "FFFBAgent", "column", "draw_t"]
 
 
 def _backward(loss: torch.Tensor, retain_graph: bool = False) -> None:
@@ -426,17 +426,20 @@ class BatchedFFFB:
         self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it
         mixture = mode in COMPOSED and self.cfg.composition != "sum"
         cpu = torch.device("cpu")  # each seed's generator, and so its draws, live there
-        y_fb, y_ff = torch.zeros(shape, device=cpu), torch.zeros(shape, device=cpu)
+        # the draws (x, gamma) of y ~ t(df); y = 0 where nothing is drawn
+        draws = [[torch.zeros(shape, device=cpu), torch.ones(shape, device=cpu)] for _ in "ab"]
         u = torch.full((n,), 0.5, dtype=torch.float64, device=cpu)
         if not deterministic:  # each seed from its own generator, in a single-seed run's order
-            df_fb, df_ff = fb.df.cpu(), ff.df.cpu()  # (no copy on the CPU)
+            dfs = fb.df.cpu(), ff.df.cpu()  # (no copy on the CPU)
             for i in rows:
                 gen = self.gens[i]
-                y_fb[i] = dist.standard_t(df_fb[i], fb.loc[i].shape, gen)
-                y_ff[i] = dist.standard_t(df_ff[i], ff.loc[i].shape, gen)
+                for (x, gamma), df in zip(draws, dfs, strict=True):
+                    x[i], gamma[i] = dist.standard_t_draws(df[i], shape[1:], gen)
                 if mixture:
                     u[i] = torch.rand((), generator=gen, device=cpu).item()
-        y_fb, y_ff, u = y_fb.to(self.device), y_ff.to(self.device), u.to(self.device)
+        y_fb, y_ff = (dist.standard_t_from(d.df, x.to(self.device), gamma.to(self.device))
+                      for d, (x, gamma) in zip((fb, ff), draws, strict=True))  # fmt: skip
+        u = u.to(self.device)
         a_fb, a_ff = fb.loc + fb.scale * y_fb, ff.loc + ff.scale * y_ff
         if mode in COMPOSED and not mixture:
             branch = torch.full((n,), SUM, device=self.device)
@@ -917,16 +920,28 @@ def column(d, i: int):
     return dist.student_t(d.df[:, i : i + 1], d.loc[:, i : i + 1], d.scale[:, i : i + 1])
 
 
-def _rsample(d, k: int, gens: list[torch.Generator], rows) -> torch.Tensor:
-    """k reparameterised samples per seed of a [N, 1, D] Student-t -> [N, k, D]; seed i's noise
-    from gens[i] with a single-seed run's shape (k, 1, D) (waiting seeds draw nothing), drawn on
-    the CPU (the draws stay differentiable in df through the copy)."""
+def draw_t(d, k: int, gens: list[torch.Generator], rows):
+    """The draws of k samples per seed of a [N, 1, D] Student-t: x ~ N(0, 1) and gamma ~
+    Gamma(df / 2) ([N, k, D] each, on the CPU), seed i's from gens[i] in a single-seed run's
+    order and shape (k, 1, D) (waiting seeds draw nothing: x = 0, gamma = 1), and d gamma /
+    d alpha for :func:`fffb.distributions.standard_t_from`."""
     n, _, size = d.loc.shape
-    y = torch.zeros(n, k, size, device="cpu")
-    df = d.df.cpu()  # (no copy on the CPU)
+    cpu = torch.device("cpu")  # each seed's generator, and so its draws, live there
+    x, gamma = torch.zeros(n, k, size, device=cpu), torch.ones(n, k, size, device=cpu)
+    df = d.df.detach().cpu()  # (no copy on the CPU)
     for i in rows:
-        y[i] = dist.standard_t(df[i], (k, 1, size), gens[i]).reshape(k, size)
-    return d.loc + d.scale * y.to(d.loc.device)
+        x[i], gamma[i] = (t.reshape(k, size) for t in
+                          dist.standard_t_draws(df[i], (k, 1, size), gens[i]))  # fmt: skip
+    return x, gamma, torch._standard_gamma_grad(0.5 * df.expand(n, k, size), gamma)
+
+
+def _rsample(d, k: int, gens: list[torch.Generator], rows) -> torch.Tensor:
+    """k reparameterised samples per seed of a [N, 1, D] Student-t -> [N, k, D], from each
+    seed's own draws (:func:`draw_t`), transformed for all seeds at once and differentiable in
+    df, each seed's numbers as drawn alone (:func:`fffb.distributions.standard_t_from`)."""
+    device = d.loc.device
+    draws = (t.to(device) for t in draw_t(d, k, gens, rows))
+    return d.loc + d.scale * dist.standard_t_from(d.df, *draws)
 
 
 class _ParamList:

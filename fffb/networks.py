@@ -190,9 +190,44 @@ def _baddbmm(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tens
     return torch.baddbmm(bias.unsqueeze(1) if bias.dim() == 2 else bias, x, w)
 
 
+class _Linear(torch.autograd.Function):
+    """``torch.baddbmm(bias, x, weight^T)`` with the weight's gradient formed in the weight's
+    own layout.
+
+    Autograd's formula for baddbmm gives the gradient of ``weight^T`` as x^T @ g, [N, in, out],
+    so the weight's gradient is its transposed view, and copying it into the flat gradient
+    buffer (fffb.method) is a transposing copy (~0.25 ms per 100 x 100 layer at N = 30). Here it
+    is g^T @ x, [N, out, in], contiguous. With mc_samples = 1 every entry is a single product
+    (B = 1, or B = 2 with a second row that carries no gradient: the value and policy heads at
+    s', detached), so the two are equal bit for bit (tests/test_invariant.py); with two rows that
+    both carry gradient (mc_samples >= 2) BLAS may round the two-term sums otherwise than
+    autograd's product does. The input's and the bias's gradients are autograd's own
+    expressions (g @ weight; g, summed over a broadcast bias's rows by autograd as for
+    baddbmm)."""
+
+    @staticmethod
+    def forward(ctx, bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        # the ctx-first form: a separate setup_context costs a signature binding per call
+        ctx.save_for_backward(x, weight)
+        return torch.baddbmm(bias, x, weight.transpose(1, 2))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_w = ctx.needs_input_grad
+        grad_x = grad.bmm(weight) if need_x else None
+        grad_w = grad.transpose(1, 2).bmm(x) if need_w else None
+        return (grad if need_bias else None), grad_x, grad_w
+
+
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """x [N, B, in], weight [N, out, in], bias [N, out] -> [N, B, out]."""
-    return _baddbmm(bias, x, weight.transpose(1, 2))
+    """x [N, B, in], weight [N, out, in], bias [N, out] -> [N, B, out] (:func:`_baddbmm`'s
+    sums; the weight's gradient in its own layout, :class:`_Linear`)."""
+    _, b, i = x.shape
+    if i * b * weight.shape[1] < 400:
+        return _baddbmm(bias, x, weight.transpose(1, 2))
+    return _Linear.apply(bias.unsqueeze(1) if bias.dim() == 2 else bias, x, weight)
 
 
 def batched_mlp(x: torch.Tensor, layers) -> torch.Tensor:

@@ -122,3 +122,58 @@ def test_a_seed_alone_and_in_any_group_takes_the_same_steps(method, fused, steps
         batched = _trajectory(method, group, 0, steps, fused)
         same = (alone == batched) | (np.isnan(alone) & np.isnan(batched))
         assert same.all(), (group, int(np.argwhere(~same.all(1))[0, 0]))
+
+
+@pytest.mark.parametrize("b, zero_row", [(1, False), (2, True)])
+def test_the_batched_linear_gives_autograds_gradients_bit_for_bit(b, zero_row):
+    """fffb.networks.batched_linear forms the weight's gradient in the weight's layout (g^T x,
+    not autograd's (x^T g)^T): the same values, bit for bit, where each entry is one product, as
+    in every product of the method with mc_samples = 1 (one row, or a second row that carries no
+    gradient). Two rows that both carry gradient (mc_samples >= 2) may round differently."""
+    from fffb.networks import batched_linear
+
+    gen = torch.Generator().manual_seed(0)
+    for n, i, o in ((1, 100, 100), (3, 305, 100), (30, 100, 100), (4, 100, 15), (2, 7, 100)):
+        x, w, bias = (torch.randn(shape, generator=gen).requires_grad_()
+                      for shape in ((n, b, i), (n, o, i), (n, o)))  # fmt: skip
+        g = torch.randn(n, b, o, generator=gen)
+        if zero_row:
+            g[:, 1] = 0.0  # a second row without gradient (the heads at s', detached)
+        ref = torch.baddbmm(bias.unsqueeze(1), x, w.transpose(1, 2))
+        want = torch.autograd.grad(ref, (x, w, bias), g)
+        out = batched_linear(x, w, bias)
+        got = torch.autograd.grad(out, (x, w, bias), g)
+        assert torch.equal(out, ref)
+        for a, e in zip(got, want, strict=True):
+            assert torch.equal(a, e)
+        assert got[1].is_contiguous()
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_draws_transformed_for_all_seeds_equal_each_seeds_own_student_t(k):
+    """The seed-batched method draws each seed's Student-t noise from its own generator and
+    transforms all seeds' draws at once (fffb.method.draw_t, fffb.distributions.standard_t_from):
+    values and gradient in df bit for bit those of each seed's fffb.distributions.standard_t."""
+    from fffb import distributions as dist
+    from fffb.method import draw_t
+
+    n, size = 5, 6
+    head = 2.0 + 5.0 * torch.rand(n, 1, 1, generator=torch.Generator().manual_seed(1))
+    head.requires_grad_()
+    d = dist.student_t(head, torch.randn(n, 1, size), torch.ones(n, 1, size))
+    weight = torch.randn(n, k, size)
+
+    gens = [torch.Generator().manual_seed(10 + i) for i in range(n)]
+    alone = torch.stack([dist.standard_t(d.df[i], (k, 1, size), gens[i]).reshape(k, size)
+                         for i in range(n)])  # fmt: skip
+    (want,) = torch.autograd.grad((alone * weight).sum(), head)
+
+    gens = [torch.Generator().manual_seed(10 + i) for i in range(n)]
+    batched = dist.standard_t_from(d.df, *draw_t(d, k, gens, range(n)))
+    (got,) = torch.autograd.grad((batched * weight).sum(), head)
+    assert torch.equal(batched, alone)
+    assert torch.equal(got, want)
+    # a seed that draws nothing (it waits) gets y = 0 and no gradient
+    gens = [torch.Generator().manual_seed(10 + i) for i in range(n)]
+    some = dist.standard_t_from(d.df, *draw_t(d, k, gens, [0, 2]))
+    assert torch.equal(some[[0, 2]], batched[[0, 2]]) and not some[[1, 3, 4]].any()
