@@ -22,7 +22,7 @@ from reports import _rliable, claims, figures, tables
 from reports.data import Section, find_sections, load_section
 from reports.render import Code, Heading, Image, Table, Text, fmt, html, markdown
 
-__all__ = ["Report", "build", "cli_main"]
+__all__ = ["Report", "ablation_display", "build", "cli_main"]
 
 FIGURES, TABLES = "figures", "tables"
 
@@ -230,7 +230,7 @@ def _ablation(w: _Writer, s: Section, reps: int, seed: int) -> None:
         table,
         "ablation",
         "the CSV has the interval bounds as columns",
-        display=_ablation_display(table),
+        display=ablation_display(table),
     )
     for task in sorted(table["task"].unique()):
         w.figure(
@@ -279,7 +279,8 @@ FEW_RUNS = 5
 FEW_RUNS_NOTE = "< 5 runs: the interval is about the runs' range"
 
 
-def _ablation_display(t: pd.DataFrame) -> pd.DataFrame:
+def ablation_display(t: pd.DataFrame) -> pd.DataFrame:
+    """The ablation table (:func:`reports.tables.ablation_table`) as the strings shown."""
     return pd.DataFrame(
         {
             "task": t["task"],

@@ -90,7 +90,29 @@ def _probes(files: dict[str, str]) -> Callable[[Path], str]:
 
 #: every table of docs/fidelity.md: name -> the function that computes its Markdown from the root
 #: of a checkout (``reference-results/`` below it)
+def _ablations(what: str) -> Callable[[Path], str]:
+    """The ablation table's per-method table (``table``: the report's, success under both
+    rules, final-window IQM, episodes to threshold, probability of improvement over fffb) or
+    the course of its runs (``course``: stage 2's metrics, reached, late collapses, final w,
+    FF-dominant early)."""
+
+    def build(root: Path) -> str:
+        from protocols import markdown as md
+        from reports import sensitivity, tables
+        from reports.build import ablation_display
+        from reports.data import load_section
+
+        path = _results(root, "ablations")
+        if what == "course":
+            return sensitivity.long_markdown(sensitivity.long_table(path))
+        return md.frame(ablation_display(tables.ablation_table(load_section(path))))
+
+    return build
+
+
 BLOCKS: dict[str, Callable[[Path], str]] = {
+    "ablations-table": _ablations("table"),
+    "ablations-course": _ablations("course"),
     "sensitivity-early": _sensitivity("sensitivity-early", long=False),
     "sensitivity-cartpole-avx2": _sensitivity("sensitivity-cartpole-avx2", long=True),
     "collapse-fffb-seed7": _steps("sensitivity-cartpole-fffb-seed7-ep50-58"),

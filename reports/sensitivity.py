@@ -13,7 +13,8 @@ rule (mean score of the final 30 episodes >= 950) and under the second reading (
 failure: that mean >= 500), each with a 95% Wilson interval; *reached*: the trailing 10-episode
 mean score reaches 950 at some episode (and the median episode it first does); *late collapse*:
 after reaching, the trailing 10-episode mean falls below 475 (half the threshold); final w (mean
-over the final 30 episodes) with a bootstrap interval; FF-dominant early (stage 1's metric).
+over the final 30 episodes) with a bootstrap interval; FF-dominant early (stage 1's metric); the
+last two are "-" for a method without a mixture ratio (a baseline of the ablation table).
 
     python -m reports.sensitivity reference-results/sensitivity-early [--out DIR]
 
@@ -94,6 +95,8 @@ def method_order(done: pd.DataFrame, protocol: dict | None) -> list[str]:
 def _early_w(episodes: pd.DataFrame) -> pd.DataFrame:
     lo, hi = WINDOW
     window = episodes[(episodes["episode"] >= lo) & (episodes["episode"] <= hi)]
+    if "w" not in window:  # runs of methods without a mixture ratio only
+        window = window.assign(w=np.nan)
     return window.groupby("run_id")[["w", "score"]].mean()
 
 
@@ -165,12 +168,15 @@ def _long_table(done: pd.DataFrame, episodes: pd.DataFrame, order: list[str]) ->
     early = _early_w(episodes)
     per_run = []
     for rid, g in episodes.sort_values("episode").groupby("run_id", sort=False):
-        scores, w = g["score"].to_numpy(float), g["w"].to_numpy(float)
+        scores = g["score"].to_numpy(float)
+        w = g["w"].to_numpy(float) if "w" in g else np.full(scores.size, np.nan)
         if scores.size < LONG:
             continue
+        has_w = bool(np.isfinite(w).all())  # a method without a mixture (a baseline) has none
         per_run.append({"run_id": rid, **run_outcome(scores),
-                        "final_w": float(w[-FINAL_WINDOW:].mean()),
-                        "ff_dominant": bool(early.loc[rid, "w"] < 0.5)})  # fmt: skip
+                        "final_w": float(w[-FINAL_WINDOW:].mean()) if has_w else math.nan,
+                        "ff_dominant": float(early.loc[rid, "w"] < 0.5) if has_w else math.nan,
+                        })  # fmt: skip
     if not per_run:
         return pd.DataFrame()
     per_run = pd.DataFrame(per_run).set_index("run_id").join(done.set_index("run_id")[["method"]])
@@ -182,7 +188,9 @@ def _long_table(done: pd.DataFrame, episodes: pd.DataFrame, order: list[str]) ->
             continue
         k, kept = int(part["success"].sum()), int((~part["obvious_failure"]).sum())
         reached, collapsed = part["reached_at"].notna(), part["collapse_at"].notna()
-        w_lo, w_hi = _boot_mean(part["final_w"].to_numpy())
+        with_w = part["final_w"].notna()
+        w_lo, w_hi = _boot_mean(part.loc[with_w, "final_w"].to_numpy()) if with_w.all() else (
+            math.nan, math.nan)  # fmt: skip
         rows.append({
             "method": method, "runs": n,
             "successes": k, "success_low": metrics.wilson(k, n)[0],
@@ -193,8 +201,9 @@ def _long_table(done: pd.DataFrame, episodes: pd.DataFrame, order: list[str]) ->
             "reached_at_median": float(part.loc[reached, "reached_at"].median())
             if reached.any() else math.nan,
             "collapsed": int(collapsed.sum()),
-            "final_w": float(part["final_w"].mean()), "final_w_low": w_lo, "final_w_high": w_hi,
-            "ff_dominant_early": int(part["ff_dominant"].sum()),
+            "final_w": float(part["final_w"].mean()) if with_w.all() else math.nan,
+            "final_w_low": w_lo, "final_w_high": w_hi,
+            "ff_dominant_early": int(part["ff_dominant"].sum()) if with_w.all() else -1,
             "success_seeds": " ".join(str(int(s)) for s in sorted(
                 done.set_index("run_id").loc[part.index[part["success"]], "seed"])) or "-",
         })  # fmt: skip
@@ -213,8 +222,9 @@ def long_display(table: pd.DataFrame) -> pd.DataFrame:
             f"{r.not_obvious} ({r.not_obvious / r.runs:.0%}) [{r.not_obvious_low:.0%}, "
             f"{r.not_obvious_high:.0%}]",
             f"{r.reached} ({at})", str(r.collapsed),
+            "-" if math.isnan(r.final_w) else
             f"{r.final_w:.2f} [{r.final_w_low:.2f}, {r.final_w_high:.2f}]",
-            str(r.ff_dominant_early),
+            "-" if r.ff_dominant_early < 0 else str(r.ff_dominant_early),
         ])  # fmt: skip
     columns = [
         "variant", "runs", f"success (final {FINAL_WINDOW} >= {THRESHOLD:g}) [95% Wilson]",

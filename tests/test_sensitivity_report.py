@@ -20,8 +20,9 @@ def _run(root, method: str, seed: int, scores: np.ndarray, w: np.ndarray, **extr
            "checkpoint_every": 0}  # fmt: skip
     rid = store.run_id(run)
     store.write_json(root / rid / store.SPEC, {"run_id": rid, "run": run})
-    rows = pd.DataFrame({"episode": np.arange(EPISODES), "steps": 10, "score": scores, "w": w,
-                         "wall_s": 0.0, "diverged": False, **extra})  # fmt: skip
+    rows = pd.DataFrame({"episode": np.arange(EPISODES), "steps": 10, "score": scores,
+                         **({} if w is None else {"w": w}), "wall_s": 0.0, "diverged": False,
+                         **extra})  # fmt: skip
     store.write_parquet(root / rid / store.EPISODES, rows)
     store.mark_done(root / rid)
 
@@ -50,6 +51,28 @@ def test_long_table_counts_each_outcome(tmp_path):
     assert row["success_seeds"] == "0"
     text = sensitivity.long_markdown(table.reset_index())
     assert "| fffb | 4 | 1 (25%)" in text and "| 3 (50) | 1 |" in text
+
+
+def test_a_method_without_a_mixture_ratio_has_outcomes_and_no_w(tmp_path):
+    """The ablation table's baselines record no w: their runs' outcomes are counted, their
+    final w and FF-dominance are not (shown as "-"), and the mixture methods' are unchanged."""
+    rise = np.r_[np.zeros(40), np.full(EPISODES - 40, 1000.0)]
+    for seed in range(2):
+        _run(tmp_path, "actor-critic", seed, rise, None)
+    _run(tmp_path, "fffb", 0, rise, np.r_[np.full(30, 0.2), np.full(EPISODES - 30, 0.9)])
+    table = sensitivity.long_table(tmp_path).set_index("method")
+    ac, fffb = table.loc["actor-critic"], table.loc["fffb"]
+    assert (ac["runs"], ac["successes"], ac["reached"]) == (2, 2, 2)
+    assert np.isnan(ac["final_w"]) and ac["ff_dominant_early"] < 0
+    assert fffb["final_w"] == pytest.approx(0.9) and fffb["ff_dominant_early"] == 1
+    text = sensitivity.long_markdown(table.reset_index())
+    assert (
+        "| actor-critic | 2 | 2 (100%) [34%, 100%] | 2 (100%) [34%, 100%] | 2 (50) | 0 | - | - |"
+        in text
+    )
+    only = tmp_path / "baselines"
+    _run(only, "actor-critic", 0, rise, None)  # a store with no w column at all
+    assert sensitivity.long_table(only).set_index("method").loc["actor-critic", "runs"] == 1
 
 
 def test_runs_shorter_than_stage_2s_are_left_to_stage_1(tmp_path):
