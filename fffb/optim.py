@@ -42,8 +42,6 @@ class SegmentLayout:
     def __init__(self, numels: Sequence[int]) -> None:
         self.numels = [int(n) for n in numels]
         self.numel = sum(self.numels)
-        self.lengths = torch.tensor(self.numels)
-
         self.offsets = [sum(self.numels[:k]) for k in range(len(self.numels))]
 
     def segments(self, x: torch.Tensor) -> list[torch.Tensor]:
