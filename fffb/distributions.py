@@ -75,7 +75,22 @@ class _Gamma(torch.autograd.Function):
     """A Gamma(alpha) draw made beforehand, with its implicit-reparameterisation gradient
     d sample / d alpha given (what ``torch._standard_gamma``'s backward computes from its draw;
     the operator has no compiled form, so :mod:`fffb.compiled` gets it from outside its
-    program). In the form with ``setup_context``, which ``torch.func`` transforms require."""
+    program). The ctx-first form, for eager code (see :mod:`fffb.invariant`)."""
+
+    @staticmethod
+    def forward(ctx, alpha: torch.Tensor, sample: torch.Tensor, dsample: torch.Tensor):
+        ctx.save_for_backward(dsample)
+        return sample.clone()
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (dsample,) = ctx.saved_tensors
+        return grad * dsample, None, None
+
+
+class _GammaC(torch.autograd.Function):
+    """:class:`_Gamma` in the ``setup_context`` form, which ``torch.func``'s transforms need
+    (``fffb.compiled`` differentiates with ``torch.func.vjp`` inside ``torch.compile``)."""
 
     @staticmethod
     def forward(alpha: torch.Tensor, sample: torch.Tensor, dsample: torch.Tensor) -> torch.Tensor:
@@ -85,10 +100,7 @@ class _Gamma(torch.autograd.Function):
     def setup_context(ctx, inputs, output) -> None:
         ctx.save_for_backward(inputs[2])
 
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (dsample,) = ctx.saved_tensors
-        return grad * dsample, None, None
+    backward = staticmethod(_Gamma.backward)
 
 
 def standard_t_from(
@@ -100,7 +112,9 @@ def standard_t_from(
     d alpha at alpha = df / 2, ``torch._standard_gamma_grad``) differentiable in df as there."""
     df = df.expand(x.shape)
     if dgamma is not None:
-        gamma = _Gamma.apply(0.5 * df, gamma, dgamma)
+        gamma = (_GammaC if torch.compiler.is_compiling() else _Gamma).apply(
+            0.5 * df, gamma, dgamma
+        )
     return x * torch.rsqrt(2.0 * gamma / df)
 
 
