@@ -88,8 +88,6 @@ def _probes(files: dict[str, str]) -> Callable[[Path], str]:
     return build
 
 
-#: every table of docs/fidelity.md: name -> the function that computes its Markdown from the root
-#: of a checkout (``reference-results/`` below it)
 def _ablations(what: str) -> Callable[[Path], str]:
     """The ablation table's per-method table (``table``: the report's, success under both
     rules, final-window IQM, episodes to threshold, probability of improvement over fffb) or
@@ -110,6 +108,8 @@ def _ablations(what: str) -> Callable[[Path], str]:
     return build
 
 
+#: every table of docs/fidelity.md: name -> the function that computes its Markdown from the root
+#: of a checkout (``reference-results/`` below it)
 BLOCKS: dict[str, Callable[[Path], str]] = {
     "ablations-table": _ablations("table"),
     "ablations-course": _ablations("course"),
