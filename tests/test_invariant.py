@@ -173,7 +173,7 @@ def test_draws_transformed_for_all_seeds_equal_each_seeds_own_student_t(k):
     (got,) = torch.autograd.grad((batched * weight).sum(), head)
     assert torch.equal(batched, alone)
     assert torch.equal(got, want)
-    # a seed that draws nothing (it waits) gets y = 0 and no gradient
+    # a seed that draws nothing (it waits) gets y = 0
     gens = [torch.Generator().manual_seed(10 + i) for i in range(n)]
     some = dist.standard_t_from(d.df, *draw_t(d, k, gens, [0, 2]))
     assert torch.equal(some[[0, 2]], batched[[0, 2]]) and not some[[1, 3, 4]].any()
