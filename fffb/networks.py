@@ -176,6 +176,18 @@ class DeepESN(nn.Module):
 # mix.
 
 
+def _small(x: torch.Tensor, out: int) -> bool:
+    """Whether x [N, B, in] times an [in, out] matrix per seed is a product of fewer than 400
+    multiply-adds, which bmm computes with its own naive loop (see :func:`_baddbmm`)."""
+    _, b, i = x.shape
+    return i * b * out < 400
+
+
+def _rows(bias: torch.Tensor) -> torch.Tensor:
+    """A bias [N, out] as [N, 1, out] (one [N, B, out] as it is), broadcast over x's rows."""
+    return bias.unsqueeze(1) if bias.dim() == 2 else bias
+
+
 def _baddbmm(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """bias [N, out] (or [N, B, out]) + x [N, B, in] @ w [N, in, out], summed exactly as
     ``torch.addmm`` per seed.
@@ -184,10 +196,9 @@ def _baddbmm(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tens
     summation order than addmm's BLAS call); those few small products are done seed by seed
     with addmm, so a batched seed reproduces a single-seed run bit for bit. Larger ones are one
     baddbmm, which calls the same BLAS routine per seed as addmm."""
-    n, b, i = x.shape
-    if i * b * w.shape[2] < 400:
-        return torch.stack([torch.addmm(bias[k], x[k], w[k]) for k in range(n)])
-    return torch.baddbmm(bias.unsqueeze(1) if bias.dim() == 2 else bias, x, w)
+    if _small(x, w.shape[2]):
+        return torch.stack([torch.addmm(bias[k], x[k], w[k]) for k in range(x.shape[0])])
+    return torch.baddbmm(_rows(bias), x, w)
 
 
 class _Linear(torch.autograd.Function):
@@ -224,10 +235,9 @@ class _Linear(torch.autograd.Function):
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """x [N, B, in], weight [N, out, in], bias [N, out] -> [N, B, out] (:func:`_baddbmm`'s
     sums; the weight's gradient in its own layout, :class:`_Linear`)."""
-    _, b, i = x.shape
-    if i * b * weight.shape[1] < 400:
+    if _small(x, weight.shape[1]):
         return _baddbmm(bias, x, weight.transpose(1, 2))
-    return _Linear.apply(bias.unsqueeze(1) if bias.dim() == 2 else bias, x, weight)
+    return _Linear.apply(_rows(bias), x, weight)
 
 
 def batched_mlp(x: torch.Tensor, layers) -> torch.Tensor:
