@@ -92,7 +92,8 @@ def _ablations(what: str) -> Callable[[Path], str]:
     """The ablation table's per-method table (``table``: the report's, success under both
     rules, final-window IQM, episodes to threshold, probability of improvement over fffb) or
     the course of its runs (``course``: stage 2's metrics, reached, late collapses, final w,
-    FF-dominant early)."""
+    FF-dominant early) or where the heads end (``heads``: the final window's d, entropies, FF's
+    scale, and FF's own clean score)."""
 
     def build(root: Path) -> str:
         from protocols import markdown as md
@@ -103,6 +104,8 @@ def _ablations(what: str) -> Callable[[Path], str]:
         path = _results(root, "ablations")
         if what == "course":
             return sensitivity.long_markdown(sensitivity.long_table(path))
+        if what == "heads":
+            return sensitivity.heads_markdown(sensitivity.heads_table(path))
         return md.frame(ablation_display(tables.ablation_table(load_section(path))))
 
     return build
@@ -113,6 +116,7 @@ def _ablations(what: str) -> Callable[[Path], str]:
 BLOCKS: dict[str, Callable[[Path], str]] = {
     "ablations-table": _ablations("table"),
     "ablations-course": _ablations("course"),
+    "ablations-heads": _ablations("heads"),
     "sensitivity-early": _sensitivity("sensitivity-early", long=False),
     "sensitivity-cartpole-avx2": _sensitivity("sensitivity-cartpole-avx2", long=True),
     "collapse-fffb-seed7": _steps("sensitivity-cartpole-fffb-seed7-ep50-58"),

@@ -42,6 +42,8 @@ __all__ = [
     "NoFinishedRuns",
     "display",
     "early_table",
+    "heads_markdown",
+    "heads_table",
     "long_display",
     "long_table",
     "main",
@@ -237,6 +239,60 @@ def long_display(table: pd.DataFrame) -> pd.DataFrame:
 
 def long_markdown(table: pd.DataFrame) -> str:
     return md.frame(long_display(table))
+
+
+#: final w at or above this: the composed policy acts with pi_FB alone (heads_table)
+FB_ALONE = 0.99
+
+
+def heads_table(results_dir: Path) -> pd.DataFrame:
+    """Where each method's two heads end: one row per method with a mixture ratio, over its done
+    runs; each run's value is its mean over the final 30 training episodes (FINAL_WINDOW) of the
+    distance d between the heads' means, their entropies H_FB and H_FF and FF's scale, given as
+    the median and range over runs; ``fb_alone``: runs whose final w is at least FB_ALONE; and
+    pi_FF's own score at the run's last evaluation without failure (mean over its evaluation
+    episodes), where the store has evaluations."""
+    done, episodes, order = _done(results_dir)
+    evals = store.load(results_dir, include_incomplete=False).evals
+    columns = [c for c in ("w", "d", "H_fb", "H_ff", "scale_ff") if c in episodes]
+    if "w" not in columns:  # baselines only
+        return pd.DataFrame()
+    final = (episodes.sort_values("episode").groupby("run_id").tail(FINAL_WINDOW)
+             .groupby("run_id")[columns].mean())  # fmt: skip
+    if not evals.empty:
+        clean = evals[(evals["policy"] == "ff") & (evals["failure"] == "none")]
+        last = clean[clean["episode_trained"] == clean.groupby("run_id")["episode_trained"]
+                     .transform("max")]  # fmt: skip
+        final = final.join(last.groupby("run_id")["score"].mean().rename("ff_score"))
+    final = final.join(done.set_index("run_id")[["method"]])
+    rows = []
+    for method in order:
+        part = final[final["method"] == method]
+        if part.empty or not np.isfinite(part["w"]).all():
+            continue
+        row = {"method": method, "runs": len(part), "fb_alone": int((part["w"] >= FB_ALONE).sum())}
+        for col in ("d", "H_fb", "H_ff", "scale_ff", "ff_score"):
+            values = part[col] if col in part else pd.Series(math.nan, index=part.index)
+            row[col], row[f"{col}_min"], row[f"{col}_max"] = (
+                values.median(), values.min(), values.max())  # fmt: skip
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def heads_markdown(table: pd.DataFrame) -> str:
+    def cell(r, col, fmt):
+        value = getattr(r, col)
+        if math.isnan(value):
+            return "-"
+        lo, hi = getattr(r, f"{col}_min"), getattr(r, f"{col}_max")
+        return f"{value:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+    rows = [[r.method, str(r.runs), str(r.fb_alone), cell(r, "d", ".2f"), cell(r, "H_fb", ".2f"),
+             cell(r, "H_ff", ".2f"), cell(r, "scale_ff", ".2f"), cell(r, "ff_score", ".1f")]
+            for r in table.itertuples()]  # fmt: skip
+    head = ["method", "runs", f"FB acts alone (final w >= {FB_ALONE})", "d", "H_FB", "H_FF",
+            "FF scale", "FF's clean score, last evaluation"]  # fmt: skip
+    return md.frame(pd.DataFrame(rows, columns=head))
 
 
 def _err(point: np.ndarray, lo: pd.Series, hi: pd.Series) -> np.ndarray:

@@ -151,3 +151,43 @@ def test_an_interval_does_not_depend_on_the_order_the_runs_were_read_in():
     assert sensitivity._boot_mean(x) == sensitivity._boot_mean(
         np.random.default_rng(4).permutation(x)
     )
+
+
+def test_the_heads_table_reads_the_final_window_and_the_last_clean_evaluation(tmp_path):
+    """Each run's values are its means over the final 30 episodes (the episodes before are
+    different by construction); FF's score is pi_FF's clean one at the last evaluation; a
+    method without a mixture ratio has no row."""
+
+    def heads(final_w, d):
+        early, late = EPISODES - 30, 30
+        return {"d": np.r_[np.full(early, 9.0), np.full(late, d)],
+                "H_fb": np.r_[np.full(early, 9.0), np.full(late, -1.0)],
+                "H_ff": np.r_[np.full(early, 9.0), np.full(late, 2.0 * d)],
+                "scale_ff": np.r_[np.full(early, 9.0), np.full(late, d / 2)],
+                "w": np.r_[np.full(early, 0.1), np.full(late, final_w)]}  # fmt: skip
+
+    rise = np.r_[np.zeros(40), np.full(EPISODES - 40, 1000.0)]
+    for seed, (w, d) in enumerate([(1.0, 1.0), (0.7, 3.0)]):
+        extra = heads(w, d)
+        _run(tmp_path, "fffb", seed, rise, extra.pop("w"), **extra)
+    _run(tmp_path, "actor-critic", 0, rise, None)
+    run_dir = next(p.parent for p in tmp_path.glob("*/spec.json")
+                   if '"seed": 0' in p.read_text() and '"fffb"' in p.read_text())  # fmt: skip
+    evals = pd.DataFrame({
+        "episode_trained": [100, 100, 300, 300, 300], "policy": ["ff", "ff", "ff", "ff", "fb"],
+        "failure": ["none", "none", "none", "occlusion-x", "none"], "eval_seed": [0, 1, 0, 0, 0],
+        "score": [50.0, 60.0, 12.0, 99.0, 1000.0], "steps": 1, "failure_fraction": 0.0,
+    })  # fmt: skip
+    store.write_parquet(run_dir / store.EVALS, evals)
+    table = sensitivity.heads_table(tmp_path).set_index("method")
+    assert list(table.index) == ["fffb"]
+    row = table.loc["fffb"]
+    assert (row["runs"], row["fb_alone"]) == (2, 1)
+    assert (row["d"], row["d_min"], row["d_max"]) == (2.0, 1.0, 3.0)
+    assert (row["H_fb"], row["H_ff"], row["scale_ff"]) == (-1.0, 4.0, 1.0)
+    assert (row["ff_score"], row["ff_score_min"], row["ff_score_max"]) == (12.0, 12.0, 12.0)
+    text = sensitivity.heads_markdown(table.reset_index())
+    assert "| fffb | 2 | 1 | 2.00 [1.00, 3.00] | -1.00 [-1.00, -1.00] | 4.00 [2.00, 6.00] |" in text
+    only = tmp_path / "baselines"
+    _run(only, "actor-critic", 0, rise, None)  # a store with no w column at all
+    assert sensitivity.heads_table(only).empty
