@@ -310,7 +310,9 @@ def ablation_display(t: pd.DataFrame) -> pd.DataFrame:
                     strict=True,
                 )
             ],
-            "episodes to threshold (median)": t["episodes_to_threshold"],
+            "episodes to threshold (median)": [
+                "-" if pd.isna(x) else f"{x:.0f}" for x in t["episodes_to_threshold"]
+            ],
             "never reached": t["never"],
             "P(improvement over fffb) [95% CI]": [
                 _interval(*r)

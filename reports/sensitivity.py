@@ -251,7 +251,9 @@ def heads_table(results_dir: Path) -> pd.DataFrame:
     distance d between the heads' means, their entropies H_FB and H_FF and FF's scale, given as
     the median and range over runs; ``fb_alone``: runs whose final w is at least FB_ALONE; and
     pi_FF's own score at the run's last evaluation without failure (mean over its evaluation
-    episodes), where the store has evaluations."""
+    episodes), where the store has evaluations; ``eta_over_pg``: what moves FB's parameters, the
+    eta path's gradient norm on them over the policy gradient's (the ratio of the run's means
+    over all its sampled steps, ``g_eta_fb`` and ``g_pg_fb``)."""
     done, episodes, order = _done(results_dir)
     evals = store.load(results_dir, include_incomplete=False).evals
     columns = [c for c in ("w", "d", "H_fb", "H_ff", "scale_ff") if c in episodes]
@@ -264,6 +266,9 @@ def heads_table(results_dir: Path) -> pd.DataFrame:
         last = clean[clean["episode_trained"] == clean.groupby("run_id")["episode_trained"]
                      .transform("max")]  # fmt: skip
         final = final.join(last.groupby("run_id")["score"].mean().rename("ff_score"))
+    if {"g_eta_fb", "g_pg_fb"} <= set(episodes):
+        means = episodes.groupby("run_id")[["g_eta_fb", "g_pg_fb"]].mean()
+        final = final.join((means["g_eta_fb"] / means["g_pg_fb"]).rename("eta_over_pg"))
     final = final.join(done.set_index("run_id")[["method"]])
     rows = []
     for method in order:
@@ -271,7 +276,7 @@ def heads_table(results_dir: Path) -> pd.DataFrame:
         if part.empty or not np.isfinite(part["w"]).all():
             continue
         row = {"method": method, "runs": len(part), "fb_alone": int((part["w"] >= FB_ALONE).sum())}
-        for col in ("d", "H_fb", "H_ff", "scale_ff", "ff_score"):
+        for col in ("d", "H_fb", "H_ff", "scale_ff", "ff_score", "eta_over_pg"):
             values = part[col] if col in part else pd.Series(math.nan, index=part.index)
             row[col], row[f"{col}_min"], row[f"{col}_max"] = (
                 values.median(), values.min(), values.max())  # fmt: skip
@@ -288,10 +293,11 @@ def heads_markdown(table: pd.DataFrame) -> str:
         return f"{value:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
 
     rows = [[r.method, str(r.runs), str(r.fb_alone), cell(r, "d", ".2f"), cell(r, "H_fb", ".2f"),
-             cell(r, "H_ff", ".2f"), cell(r, "scale_ff", ".2f"), cell(r, "ff_score", ".1f")]
-            for r in table.itertuples()]  # fmt: skip
+             cell(r, "H_ff", ".2f"), cell(r, "scale_ff", ".2f"), cell(r, "ff_score", ".1f"),
+             cell(r, "eta_over_pg", ".3g")] for r in table.itertuples()]  # fmt: skip
     head = ["method", "runs", f"FB acts alone (final w >= {FB_ALONE})", "d", "H_FB", "H_FF",
-            "FF scale", "FF's clean score, last evaluation"]  # fmt: skip
+            "FF scale", "FF's clean score, last evaluation",
+            "eta path / policy gradient on FB, whole run"]  # fmt: skip
     return md.frame(pd.DataFrame(rows, columns=head))
 
 

@@ -3,6 +3,8 @@ store whose runs' outcomes are known by construction."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -164,7 +166,10 @@ def test_the_heads_table_reads_the_final_window_and_the_last_clean_evaluation(tm
                 "H_fb": np.r_[np.full(early, 9.0), np.full(late, -1.0)],
                 "H_ff": np.r_[np.full(early, 9.0), np.full(late, 2.0 * d)],
                 "scale_ff": np.r_[np.full(early, 9.0), np.full(late, d / 2)],
-                "w": np.r_[np.full(early, 0.1), np.full(late, final_w)]}  # fmt: skip
+                "w": np.r_[np.full(early, 0.1), np.full(late, final_w)],
+                # the whole run's means (NaN: an episode without a sampled step): 3.0 / 1.5
+                "g_eta_fb": np.r_[math.nan, np.full(EPISODES - 1, 3.0)],
+                "g_pg_fb": np.r_[math.nan, np.full(149, 1.0), np.full(150, 2.0)]}  # fmt: skip
 
     rise = np.r_[np.zeros(40), np.full(EPISODES - 40, 1000.0)]
     for seed, (w, d) in enumerate([(1.0, 1.0), (0.7, 3.0)]):
@@ -186,6 +191,7 @@ def test_the_heads_table_reads_the_final_window_and_the_last_clean_evaluation(tm
     assert (row["d"], row["d_min"], row["d_max"]) == (2.0, 1.0, 3.0)
     assert (row["H_fb"], row["H_ff"], row["scale_ff"]) == (-1.0, 4.0, 1.0)
     assert (row["ff_score"], row["ff_score_min"], row["ff_score_max"]) == (12.0, 12.0, 12.0)
+    assert row["eta_over_pg"] == pytest.approx(3.0 / (149 + 300) * 299)
     text = sensitivity.heads_markdown(table.reset_index())
     assert "| fffb | 2 | 1 | 2.00 [1.00, 3.00] | -1.00 [-1.00, -1.00] | 4.00 [2.00, 6.00] |" in text
     only = tmp_path / "baselines"
