@@ -10,9 +10,8 @@ function compiled by ``torch.compile`` (inductor's C++ backend): the two gradien
 [N, P]), are gathered into flat rows and consumed by the trace and optimizer arithmetic in the
 same program, and the small products of batch-1 inputs are broadcast multiplies and reductions the
 compiler fuses with their neighbours (BLAS is slow at 1-2 rows). Measured (README, "How long it
-takes here"): faster than the other paths for one seed and groups of 8, slower than the fused
-kernels for 15 and 30 seeds, where the compiler forms each weight's gradient in a scalar loop
-indexed over the flat row.
+takes here"): faster than the other paths for one seed and groups of 8 and 15, level with the
+fused kernels at 30 seeds.
 
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
 single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
@@ -28,6 +27,9 @@ float32 rounding per step (tests/test_compiled.py states the tolerance over a fe
 and a run records ``kernels = "compiled"``. Within the compiled path a seed's numbers do not depend
 on its batch: the seed count is a dynamic dimension (one kernel for every N >= 2, and a seed alone
 is computed as a batch of two identical rows, as :mod:`fffb.fused` does).
+
+The program allocates its temporaries at every call; :mod:`fffb.heap` keeps glibc from handing
+their memory back to the kernel between steps (a process that compiles it sets that once).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import math
 import torch
 
 from fffb import distributions as dist
-from fffb import invariant
+from fffb import heap, invariant
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
 from fffb.method import BatchedParts, column, draw_t
@@ -295,6 +297,7 @@ def _program(core):
     a group that splits or shrinks does not compile again)."""
     key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
     if key not in _PROGRAMS:
+        heap.keep_freed_memory()  # its temporaries are allocated at every call (fffb.heap)
 
         def program(st: dict, inp: dict) -> dict:
             return _update(core, st, inp)
