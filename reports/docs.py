@@ -93,7 +93,7 @@ def _ablations(what: str) -> Callable[[Path], str]:
     rules, final-window IQM, episodes to threshold, probability of improvement over fffb) or
     the course of its runs (``course``: stage 2's metrics, reached, late collapses, final w,
     FF-dominant early) or where the heads end (``heads``: the final window's d, entropies, FF's
-    scale, and FF's own clean score)."""
+    scale, FF's own clean score, and the eta path's share of FB's gradient)."""
 
     def build(root: Path) -> str:
         from protocols import markdown as md

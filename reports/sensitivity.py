@@ -71,9 +71,12 @@ def _boot_mean(x: np.ndarray) -> tuple[float, float]:
     return float(lo[0]), float(hi[0])
 
 
-def _done(results_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
-    """The done runs, their episodes, and the methods in the protocol's order."""
-    res = store.load(results_dir, include_incomplete=False)
+def _done(
+    results_dir: Path, res: store.Results | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+    """The done runs, their episodes, and the methods in the protocol's order (from ``res``, the
+    store already loaded, where given)."""
+    res = res if res is not None else store.load(results_dir, include_incomplete=False)
     if res.runs.empty:
         raise NoFinishedRuns(
             f"{results_dir}: no finished runs yet (`fffb status {results_dir}` shows how far "
@@ -254,8 +257,9 @@ def heads_table(results_dir: Path) -> pd.DataFrame:
     episodes), where the store has evaluations; ``eta_over_pg``: what moves FB's parameters, the
     eta path's gradient norm on them over the policy gradient's (the ratio of the run's means
     over all its sampled steps, ``g_eta_fb`` and ``g_pg_fb``)."""
-    done, episodes, order = _done(results_dir)
-    evals = store.load(results_dir, include_incomplete=False).evals
+    res = store.load(results_dir, include_incomplete=False)
+    done, episodes, order = _done(results_dir, res)
+    evals = res.evals
     columns = [c for c in ("w", "d", "H_fb", "H_ff", "scale_ff") if c in episodes]
     if "w" not in columns:  # baselines only
         return pd.DataFrame()

@@ -1,4 +1,4 @@
-"""fffb.heap: with the thresholds set, a step's worth of large buffers freed and allocated again
+"""fffb.heap: with its settings, a step's worth of large buffers freed and allocated again
 takes no new pages from the kernel (without them, glibc hands them back and faults them in again:
 what made the compiled program's steps slow)."""
 
@@ -48,8 +48,8 @@ def test_freed_buffers_are_reused_without_new_pages():
 
 
 def test_the_compiled_program_keeps_freed_memory(monkeypatch):
-    """Making the program (not compiling it: that happens at its first call) sets the
-    thresholds."""
+    """Making the program (not compiling it: that happens at its first call) applies
+    fffb.heap's settings."""
     import numpy as np
 
     from fffb import compiled
