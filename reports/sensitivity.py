@@ -35,6 +35,7 @@ import pandas as pd
 from protocols import markdown as md
 from protocols import store
 from reports import metrics
+from reports.tables import final_evals
 
 __all__ = [
     "LONG",
@@ -266,10 +267,9 @@ def heads_table(results_dir: Path) -> pd.DataFrame:
     final = (episodes.sort_values("episode").groupby("run_id").tail(FINAL_WINDOW)
              .groupby("run_id")[columns].mean())  # fmt: skip
     if not evals.empty:
-        clean = evals[(evals["policy"] == "ff") & (evals["failure"] == "none")]
-        last = clean[clean["episode_trained"] == clean.groupby("run_id")["episode_trained"]
-                     .transform("max")]  # fmt: skip
-        final = final.join(last.groupby("run_id")["score"].mean().rename("ff_score"))
+        last = final_evals(evals)
+        clean = last[(last["policy"] == "ff") & (last["failure"] == "none")]
+        final = final.join(clean.groupby("run_id")["score"].mean().rename("ff_score"))
     if {"g_eta_fb", "g_pg_fb"} <= set(episodes):
         means = episodes.groupby("run_id")[["g_eta_fb", "g_pg_fb"]].mean()
         final = final.join((means["g_eta_fb"] / means["g_pg_fb"]).rename("eta_over_pg"))
