@@ -9,9 +9,9 @@ function compiled by ``torch.compile`` (inductor's C++ backend): the two gradien
 ``torch.func.vjp`` of the losses with respect to each parameter tensor (views of the flat buffer
 [N, P]), are gathered into flat rows and consumed by the trace and optimizer arithmetic in the
 same program, and the small products of batch-1 inputs are broadcast multiplies and reductions the
-compiler fuses with their neighbours (BLAS is slow at 1-2 rows). Measured (README, "How long it
-takes here"): faster than the other paths for one seed and groups of 8 and 15, level with the
-fused kernels at 30 seeds.
+compiler fuses with their neighbours (BLAS is slow at 1-2 rows), except the weights' gradients,
+which are batched matrix products (:class:`_Linear`). Measured: README, "How long it takes
+here".
 
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
 single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
@@ -48,10 +48,34 @@ from fffb.method import BatchedParts, column, draw_t
 __all__ = ["CompiledStep"]
 
 
+class _Linear(torch.autograd.Function):
+    """x [N, B, in] @ weight [N, out, in]^T + bias [N, out]. The forward and the input's gradient
+    are broadcast multiplies and sums (B is 1-2 here: fusable reductions, not BLAS calls); the
+    weight's gradient, an outer product of B rows, is one batched matrix product: written as a
+    multiply, inductor flattens it to one loop over out * in whose operands it cannot vectorise
+    (in = 100 is not a multiple of the vector width), a scalar loop several times slower."""
+
+    @staticmethod
+    def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        return (x.unsqueeze(-2) * weight.unsqueeze(1)).sum(-1) + bias.unsqueeze(1)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0], inputs[1])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        grad_x = (grad.unsqueeze(-1) * weight.unsqueeze(1)).sum(-2)
+        rows, inputs = grad.transpose(1, 2), x
+        if x.shape[1] == 1:  # inductor writes a product over one row as that scalar loop again
+            rows = torch.cat([rows, torch.zeros_like(rows)], dim=2)
+            inputs = torch.cat([inputs, torch.zeros_like(inputs)], dim=1)
+        return grad_x, torch.bmm(rows, inputs), grad.sum(1)
+
+
 def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """x [N, B, in] @ weight [N, out, in]^T + bias [N, out] as a broadcast multiply and a sum
-    over ``in`` (B is 1-2 here: a fusable reduction, not a BLAS call)."""
-    return (x.unsqueeze(-2) * weight.unsqueeze(1)).sum(-1) + bias.unsqueeze(1)
+    return _Linear.apply(x, weight, bias)
 
 
 def _mlp(x: torch.Tensor, layers) -> torch.Tensor:

@@ -57,6 +57,28 @@ def test_compiled_needs_the_fast_optimizer_with_t_momentum():
             BatchedFFFB(5, LOW, HIGH, [0, 1], cfg, compiled=True)
 
 
+@pytest.mark.parametrize("rows", [1, 2])
+def test_the_programs_linear_layer_has_the_gradients_of_a_linear_layer(rows):
+    """fffb.compiled's linear layer (its own backward: a batched product for the weight's
+    gradient, a product over one row padded to two) against autograd through baddbmm, under
+    torch.func.vjp as the program calls it; eager, so it runs without --compiled."""
+    from fffb.compiled import _linear
+
+    gen = torch.Generator().manual_seed(0)
+    x, weight, bias, grad = (torch.randn(*shape, generator=gen) for shape in (
+        (3, rows, 7), (3, 5, 7), (3, 5), (3, rows, 5)))  # fmt: skip
+
+    def reference(x, weight, bias):
+        return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+    out, vjp = torch.func.vjp(_linear, x, weight, bias)
+    out_ref, vjp_ref = torch.func.vjp(reference, x, weight, bias)
+    torch.testing.assert_close(out, out_ref)
+    for got, want in zip(vjp(grad), vjp_ref(grad), strict=True):
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want)
+
+
 def _steps(core, steps, rng_seed=0):
     """Synthetic observations (the same for every seed of the batch), yielding after each."""
     rng = np.random.default_rng(rng_seed)

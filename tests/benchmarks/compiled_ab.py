@@ -1,0 +1,92 @@
+"""Two versions of the compiled step side by side in one process: this checkout's
+``fffb/compiled.py`` and another file of it (e.g. a worktree of an older commit), each driving its
+own learner, ten act + observe steps of one then ten of the other, in turn; ms per seed-step of
+each and their ratio. Interleaving in one process makes the ratio robust to the load beside it
+(both versions see the same), which separate runs on a shared machine are not.
+
+Run: PYTHONPATH=. python tests/benchmarks/compiled_ab.py OTHER/fffb/compiled.py [--seeds 30]
+[--seconds 80] [--pause PID,PID,...]
+
+Only ``fffb/compiled.py`` is swapped: the rest of ``fffb`` is this checkout's, so the other file
+must fit it (a change confined to that module). Both programs are compiled first (minutes each on
+a fresh machine, then inductor's cache); ``--pause`` stops the given processes (SIGSTOP) while
+timing and resumes them after.
+"""
+
+import argparse
+import importlib.util
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+import torch
+
+import fffb.compiled
+from fffb.method import DIAGNOSE_EVERY, BatchedFFFB
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("other", help="the other version's fffb/compiled.py")
+    parser.add_argument("--seeds", type=int, default=30)
+    parser.add_argument("--seconds", type=float, default=80.0)
+    parser.add_argument("--pause", default="", help="PIDs to stop while timing, comma-separated")
+    args = parser.parse_args(argv)
+    if not os.path.isfile(args.other):
+        parser.error(f"{args.other}: no such file (give the other version's fffb/compiled.py)")
+    torch.set_num_threads(1)
+    spec = importlib.util.spec_from_file_location("fffb_compiled_other", args.other)
+    other = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(other)
+    modules = {"other": other, "this": fffb.compiled}
+    n = args.seeds
+    cores = {k: BatchedFFFB(5, np.array([-1.0]), np.array([1.0]), list(range(n)), compiled=True)
+             for k in modules}  # fmt: skip
+    rng = np.random.default_rng(0)
+    obs = {k: rng.normal(size=(n, 5)).astype(np.float32) for k in modules}
+
+    def step(k):
+        # BatchedFFFB._observe imports CompiledStep from fffb.compiled at each call
+        sys.modules["fffb.compiled"] = modules[k]
+        action = cores[k].act(obs[k])
+        nxt = rng.normal(size=(n, 5)).astype(np.float32)
+        cores[k].observe(obs[k], action, np.ones(n), nxt, np.zeros(n, bool), np.zeros(n, bool))
+        obs[k] = nxt
+
+    for k in modules:  # compile (or load) and warm up
+        for _ in range(25):
+            step(k)
+    pids = []
+    total, count = dict.fromkeys(modules, 0.0), dict.fromkeys(modules, 0)
+    try:
+        for pid in (int(p) for p in args.pause.split(",") if p):
+            try:
+                os.kill(pid, signal.SIGSTOP)
+                pids.append(pid)
+            except ProcessLookupError:
+                print(f"--pause: no process {pid}, not paused", file=sys.stderr)
+        start = time.time()
+        while time.time() - start < args.seconds:
+            for k in modules:
+                t = time.perf_counter()
+                for _ in range(10):
+                    step(k)
+                total[k] += time.perf_counter() - t
+                count[k] += 10
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        sys.modules["fffb.compiled"] = fffb.compiled
+    per = {k: total[k] / count[k] / n * 1e3 for k in modules}
+    every = f"every {DIAGNOSE_EVERY}th the eager diagnostics step"
+    print(f"N = {n}, {count['this']} steps each ({every})")
+    print(f"  {args.other}: {per['other']:.2f} ms per seed-step")
+    print(f"  fffb/compiled.py: {per['this']:.2f} ms per seed-step")
+    print(f"  other / this: {per['other'] / per['this']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
