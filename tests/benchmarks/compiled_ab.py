@@ -16,15 +16,14 @@ timing and resumes them after.
 import argparse
 import importlib.util
 import os
-import signal
 import sys
 import time
 
-import numpy as np
 import torch
+from learner_speed import paused, stepper
 
 import fffb.compiled
-from fffb.method import DIAGNOSE_EVERY, BatchedFFFB
+from fffb.method import DIAGNOSE_EVERY
 
 
 def main(argv=None) -> int:
@@ -42,42 +41,28 @@ def main(argv=None) -> int:
     spec.loader.exec_module(other)
     modules = {"other": other, "this": fffb.compiled}
     n = args.seeds
-    cores = {k: BatchedFFFB(5, np.array([-1.0]), np.array([1.0]), list(range(n)), compiled=True)
-             for k in modules}  # fmt: skip
-    rng = np.random.default_rng(0)
-    obs = {k: rng.normal(size=(n, 5)).astype(np.float32) for k in modules}
+    steppers = {k: stepper(n, "compiled") for k in modules}
 
     def step(k):
         # BatchedFFFB._observe imports CompiledStep from fffb.compiled at each call
         sys.modules["fffb.compiled"] = modules[k]
-        action = cores[k].act(obs[k])
-        nxt = rng.normal(size=(n, 5)).astype(np.float32)
-        cores[k].observe(obs[k], action, np.ones(n), nxt, np.zeros(n, bool), np.zeros(n, bool))
-        obs[k] = nxt
+        steppers[k]()
 
     for k in modules:  # compile (or load) and warm up
         for _ in range(25):
             step(k)
-    pids = []
     total, count = dict.fromkeys(modules, 0.0), dict.fromkeys(modules, 0)
     try:
-        for pid in (int(p) for p in args.pause.split(",") if p):
-            try:
-                os.kill(pid, signal.SIGSTOP)
-                pids.append(pid)
-            except ProcessLookupError:
-                print(f"--pause: no process {pid}, not paused", file=sys.stderr)
-        start = time.time()
-        while time.time() - start < args.seconds:
-            for k in modules:
-                t = time.perf_counter()
-                for _ in range(10):
-                    step(k)
-                total[k] += time.perf_counter() - t
-                count[k] += 10
+        with paused([int(p) for p in args.pause.split(",") if p]):
+            start = time.time()
+            while time.time() - start < args.seconds:
+                for k in modules:
+                    t = time.perf_counter()
+                    for _ in range(10):
+                        step(k)
+                    total[k] += time.perf_counter() - t
+                    count[k] += 10
     finally:
-        for pid in pids:
-            os.kill(pid, signal.SIGCONT)
         sys.modules["fffb.compiled"] = fffb.compiled
     per = {k: total[k] / count[k] / n * 1e3 for k in modules}
     every = f"every {DIAGNOSE_EVERY}th the eager diagnostics step"

@@ -15,6 +15,7 @@ step ends with its actions copied to the CPU, so a GPU step is timed to its end.
 """
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -49,6 +50,32 @@ def stepper(n: int, kernels: str, device: str = "cpu"):
     return step
 
 
+@contextlib.contextmanager
+def paused(pids):
+    """Stop the processes ``pids`` (SIGSTOP) for the block and resume them (SIGCONT) after, also
+    when the block fails or this process gets SIGTERM; a pid with no process is reported and
+    skipped."""
+    stopped = []
+
+    def resume(*_):
+        for pid in stopped:
+            os.kill(pid, signal.SIGCONT)
+        sys.exit(1)
+
+    signal.signal(signal.SIGTERM, resume)
+    try:
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+            except ProcessLookupError:
+                print(f"--pause: no process {pid}, not paused", file=sys.stderr)
+        yield
+    finally:
+        for pid in stopped:
+            os.kill(pid, signal.SIGCONT)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pause", default="", help="PIDs to stop while timing, comma-separated")
@@ -68,16 +95,8 @@ def main(argv=None) -> int:
             step()
     print(f"warm-up {time.time() - start:.0f} s", flush=True)
 
-    def resume(*_):
-        for pid in pids:
-            os.kill(pid, signal.SIGCONT)
-        sys.exit(1)
-
-    signal.signal(signal.SIGTERM, resume)
     means: dict = {}
-    try:
-        for pid in pids:
-            os.kill(pid, signal.SIGSTOP)
+    with paused(pids):
         for _ in range(2):
             for case, step in steppers.items():
                 times = []
@@ -86,9 +105,6 @@ def main(argv=None) -> int:
                     step()
                     times.append(time.perf_counter() - t)
                 means.setdefault(case, []).append(float(np.mean(times)))
-    finally:
-        for pid in pids:
-            os.kill(pid, signal.SIGCONT)
     base = min(means[(1, "eager", "cpu")])
     print("| seeds N | kernels | device | ms per step | ms per seed-step | x eager single seed |")
     print("| --- | --- | --- | --- | --- | --- |")
