@@ -14,13 +14,14 @@ reuse the method's parts (networks, td-AmsProp, adaptive traces, t-soft target, 
 
 from __future__ import annotations
 
-from baselines.actor_critic import ActorCriticAgent, TimeAugmentedAgent
+from baselines.actor_critic import ActorCriticAgent, BatchedActorCritic, TimeAugmentedAgent
 from baselines.config import ActorCriticConfig, LSTMConfig, TimeAugmentedConfig
 from baselines.lstm import LSTMAgent
 
 __all__ = [
     "ActorCriticAgent",
     "ActorCriticConfig",
+    "BatchedActorCritic",
     "LSTMAgent",
     "LSTMConfig",
     "TimeAugmentedAgent",

@@ -31,7 +31,7 @@ from fffb.agent import Agent, action_bounds, squash_action
 from fffb.optim import FlatParams, FlatSlice, make_optimizer
 from fffb.traces import AdaptiveTraces, TSoftTarget
 
-__all__ = ["OnlineActorCriticBase"]
+__all__ = ["OnlineActorCriticBase", "seed_of"]
 
 
 class OnlineActorCriticBase(Agent):
@@ -60,8 +60,8 @@ class OnlineActorCriticBase(Agent):
         # as FFFBAgent: one stream for the initial weights, one for the action draws
         init_seq, sample_seq = np.random.SeedSequence(seed).spawn(2)
         self._sample_seq = sample_seq
-        self.init_gen = torch.Generator().manual_seed(_seed_of(init_seq))
-        self.gen = torch.Generator().manual_seed(_seed_of(sample_seq))
+        self.init_gen = torch.Generator().manual_seed(seed_of(init_seq))
+        self.gen = torch.Generator().manual_seed(seed_of(sample_seq))
 
     def _setup(self, nets: nn.Module) -> None:
         """Flat buffer, td-AmsProp, traces and the t-soft target of ``nets.value``."""
@@ -102,7 +102,7 @@ class OnlineActorCriticBase(Agent):
     def reset(self, seed: int | None = None) -> None:
         if seed is not None:  # an episode seed makes this episode's draws reproducible alone
             seq = np.random.SeedSequence(self._sample_seq.entropy, spawn_key=(1, int(seed)))
-            self.gen.manual_seed(_seed_of(seq))
+            self.gen.manual_seed(seed_of(seq))
         self.traces.reset()
         self._last: dict[str, Any] | None = None  # what act drew, for observe
         self._base: dict[str, Any] | None = None  # outputs at s' before the update (traces)
@@ -207,7 +207,8 @@ class OnlineActorCriticBase(Agent):
         self.flat.check_views()
 
 
-def _seed_of(seq: np.random.SeedSequence) -> int:
+def seed_of(seq: np.random.SeedSequence) -> int:
+    """A torch seed from a numpy SeedSequence (each baseline's weight and action streams)."""
     return int(seq.generate_state(1, np.uint64)[0])
 
 

@@ -40,7 +40,7 @@ from fffb.networks import (
 from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
-__all__ = ["BatchedFFFB", "BatchedParts", "FFFBAgent", "column", "draw_t"]
+__all__ = ["BatchedFFFB", "BatchedParts", "FFFBAgent", "column", "draw_t", "flat_views"]
 
 
 def _backward(loss: torch.Tensor, retain_graph: bool = False) -> None:
@@ -104,12 +104,18 @@ def _seed_generators(seed: int) -> tuple[torch.Generator, torch.Generator, np.ra
     return init_gen, gen, sample_seq
 
 
+#: the MLP parts of :class:`FFFBNetworks`, each an MLP body and a linear head
+PARTS = ("value", "fb", "ff", "encoder", "prior", "dynamics", "decoder")
+
+
 class BatchedParts:
     """Batched forward passes of the parts of Fig. 4 over parameter views [N, ...], named as in
     :class:`FFFBNetworks` (``views``: parameters, ``buffers``: reservoirs; empty for parts
-    that only compute the heads)."""
+    that only compute the heads). ``names``: the template's MLP parts (children with an MLP
+    ``body`` and a linear ``head``, as ``ValueNet`` and ``StudentTHead``), for another bundle of
+    them (the baselines')."""
 
-    def __init__(self, template: FFFBNetworks, views, buffers, cfg: FFFBConfig) -> None:
+    def __init__(self, template: nn.Module, views, buffers, cfg, names=PARTS) -> None:
         self.views, self.buffers, self.cfg = views, buffers, cfg
         self.template = template
         depth = len(cfg.hidden_sizes)
@@ -122,8 +128,7 @@ class BatchedParts:
                             views.get(f"{ln}.weight"), views.get(f"{ln}.bias")))  # fmt: skip
             return out
 
-        self.mlps = {name: mlp(f"{name}.body.body") for name in
-                     ("value", "fb", "ff", "encoder", "prior", "dynamics", "decoder")}  # fmt: skip
+        self.mlps = {name: mlp(f"{name}.body.body") for name in names}
         self.heads = {name: (views[f"{name}.head.weight"], views[f"{name}.head.bias"])
                       for name in self.mlps}  # fmt: skip
         self.esn = {
@@ -161,7 +166,7 @@ class BatchedParts:
         return state if self.cfg.esn_readout == "concat" else state[..., -self.cfg.esn_units :]
 
 
-def _views(buffer: torch.Tensor, names, shapes) -> dict[str, torch.Tensor]:
+def flat_views(buffer: torch.Tensor, names, shapes) -> dict[str, torch.Tensor]:
     """name -> [N, *shape] view of consecutive columns of ``buffer`` [N, P]."""
     out, offset = {}, 0
     for name, shape in zip(names, shapes, strict=True):
@@ -317,15 +322,17 @@ class BatchedFFFB:
     # ------------------------------------------------------------------ buffers and views
     def _bind(self) -> None:
         """(Re)build the parameter views of the flat buffers and the batched parts."""
-        params = _views(self.flat, self.param_names, self.param_shapes)
+        params = flat_views(self.flat, self.param_names, self.param_shapes)
         self.params = {}
-        grads = _views(self.grad, self.param_names, self.param_shapes)
+        grads = flat_views(self.grad, self.param_names, self.param_shapes)
         for name, view in params.items():
             leaf = nn.Parameter(view)  # shares the flat storage
             leaf.grad = grads[name]
             self.params[name] = leaf
         value_names = self.param_names[: self.n_value_tensors]
-        target = _views(self.flat_target, value_names, self.param_shapes[: self.n_value_tensors])
+        target = flat_views(
+            self.flat_target, value_names, self.param_shapes[: self.n_value_tensors]
+        )
         self.parts = BatchedParts(self._template, self.params, self.esn_buffers, self.cfg)
         self.target_parts = BatchedParts(self._template, {**self.params, **target},
                                          self.esn_buffers, self.cfg)  # fmt: skip
@@ -761,9 +768,11 @@ class BatchedFFFB:
         if getattr(self, "_gbuf_key", None) != key:
             self._gbuf = torch.empty_like(self.grad)
             self._gbuf_views = list(
-                _views(self._gbuf, self.param_names, self.param_shapes).values()
+                flat_views(self._gbuf, self.param_names, self.param_shapes).values()
             )
-            self._grad_views = list(_views(self.grad, self.param_names, self.param_shapes).values())
+            self._grad_views = list(
+                flat_views(self.grad, self.param_names, self.param_shapes).values()
+            )
             self._gbuf_key = key
         return self._gbuf, self._gbuf_views, self._grad_views
 

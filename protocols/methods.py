@@ -28,12 +28,15 @@ import numpy as np
 from baselines import (
     ActorCriticAgent,
     ActorCriticConfig,
+    BatchedActorCritic,
     LSTMAgent,
     LSTMConfig,
     TimeAugmentedAgent,
     TimeAugmentedConfig,
 )
 from fffb import Agent, FFFBAgent, FFFBConfig
+from fffb.fused import KERNELS
+from fffb.method import BatchedFFFB
 
 __all__ = [
     "MethodSpec",
@@ -64,6 +67,12 @@ class MethodSpec:
     config_fields: tuple[str, ...] | None  # valid override names; None = the factory checks
     defaults: Mapping[str, Any]  # overrides applied before the user's (the ablation's change)
     config_class: type | None = None  # the dataclass the factory builds (see resolved_config)
+    #: the seed-batched implementation (``fffb.agent.BatchedAgent``), built as
+    #: ``batched(observation_size, action_low, action_high, seeds, config, fused=..., compiled=...,
+    #: device=...)`` from a ``config_class`` instance; None: one seed per process
+    batched: Callable[..., Any] | None = None
+    #: the kernels it can be computed with (``fffb.fused.KERNELS``' names)
+    batched_kernels: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, MethodSpec] = {}
@@ -78,11 +87,16 @@ def register(
     config_fields: Iterable[str] | None = None,
     defaults: Mapping[str, Any] | None = None,
     config_class: type | None = None,
+    batched: Callable[..., Any] | None = None,
+    batched_kernels: Iterable[str] = (),
 ) -> MethodSpec:
     """Add a method. ``modes`` must include "composed"; a duplicate name is an error.
     ``config_class``: the dataclass the factory builds from ``defaults`` and the overrides (its
     fields are then the valid overrides unless ``config_fields`` says otherwise); with it, every
-    run records its method's full configuration, defaults included (:func:`resolved_config`)."""
+    run records its method's full configuration, defaults included (:func:`resolved_config`).
+    ``batched`` (with ``config_class``): a seed-batched implementation whose row i computes what
+    ``factory`` builds for seed i, bit for bit (:class:`MethodSpec`), computed with one of
+    ``batched_kernels``; the trainers then run every seed of the method through it, alone too."""
     if name in _REGISTRY:
         raise ValueError(f"method {name!r} is already registered")
     modes = tuple(modes)
@@ -91,7 +105,11 @@ def register(
     if config_fields is None and config_class is not None:
         config_fields = [f.name for f in dataclasses.fields(config_class)]
     fields = None if config_fields is None else tuple(config_fields)
-    spec = MethodSpec(name, factory, modes, description, fields, dict(defaults or {}), config_class)
+    batched_kernels = tuple(batched_kernels)
+    if batched is not None and (config_class is None or not batched_kernels):
+        raise ValueError("a seed-batched implementation needs config_class and batched_kernels")
+    spec = MethodSpec(name, factory, modes, description, fields, dict(defaults or {}),
+                      config_class, batched, batched_kernels)  # fmt: skip
     if fields is not None:
         _check_fields(spec, spec.defaults)
     _REGISTRY[name] = spec
@@ -267,30 +285,37 @@ def _fffb_factory(observation_size, action_low, action_high, seed, **overrides) 
 
 
 def batchable(name: str) -> bool:
-    """True for methods with a seed-batched implementation (the FB/FF method and its ablations,
-    with the default optimizer); baselines always run one seed per process."""
-    spec = _spec(name)
-    return spec.factory is _fffb_factory
+    """True for methods with a seed-batched implementation (the FB/FF method, its ablations and
+    ``actor-critic`` / ``time-augmented``, with the default optimizer); the others (``lstm``)
+    run one seed per process."""
+    return _spec(name).batched is not None
 
 
 def kernels(name: str) -> str:
-    """The kernels a run of ``name`` is computed with (:func:`fffb.fused.default_kernels`:
-    ``FFFB_KERNELS``, by default ``fused``) for a batchable method, ``eager`` for the others;
+    """The kernels a run of ``name`` is computed with: for a batchable method
+    :func:`fffb.fused.default_kernels` (``FFFB_KERNELS``, by default ``fused``), ``fused`` where
+    that asks for ``compiled`` and the method has no compiled program; ``eager`` for the others;
     the same for a seed alone and in a group of any size."""
     from fffb import fused
 
-    return fused.default_kernels() if batchable(name) else "eager"
+    spec = _spec(name)
+    if spec.batched is None:
+        return "eager"
+    choice = fused.default_kernels()
+    if choice not in spec.batched_kernels:
+        choice = "fused" if choice == "compiled" and "fused" in spec.batched_kernels else "eager"
+    return choice
 
 
 def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
                  fused: bool | None = None, compiled: bool | None = None, device=None,
                  **overrides):  # fmt: skip
-    """A :class:`fffb.method.BatchedFFFB` of ``seeds`` for a batchable method (row i behaves as
-    ``make(name, ..., seed=seeds[i], **overrides)``; ``fused`` (fffb.fused) and ``compiled``
-    (fffb.compiled), None: :func:`kernels`'s choice; ``device``, None:
-    :func:`fffb.device.default_device`)."""
+    """The seed-batched implementation (:class:`fffb.method.BatchedFFFB`,
+    :class:`baselines.actor_critic.BatchedActorCritic`) of ``seeds`` for a batchable method
+    (row i behaves as ``make(name, ..., seed=seeds[i], **overrides)``); ``fused``
+    (fffb.fused) and ``compiled`` (fffb.compiled), None: :func:`kernels`'s choice; ``device``,
+    None: :func:`fffb.device.default_device`)."""
     from fffb.device import default_device
-    from fffb.method import BatchedFFFB
 
     spec = _spec(name)
     if not batchable(name):
@@ -298,7 +323,7 @@ def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
     _check_fields(spec, overrides)
     low, high = np.asarray(action_space.low), np.asarray(action_space.high)
     obs_size = int(np.prod(observation_space.shape))
-    config = FFFBConfig(**{**spec.defaults, **overrides})
+    config = spec.config_class(**{**spec.defaults, **overrides})
     choice = kernels(name)
     if compiled is None:
         compiled = choice == "compiled"
@@ -306,15 +331,16 @@ def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
         fused = choice in ("fused", "compiled")
     if device is None:
         device = default_device()
-    return BatchedFFFB(obs_size, low, high, list(seeds), config, fused=fused, compiled=compiled,
-                       device=device)  # fmt: skip
+    return spec.batched(obs_size, low, high, list(seeds), config, fused=fused, compiled=compiled,
+                        device=device)  # fmt: skip
 
 
 def register_variant(name: str, description: str, **fields: Any) -> MethodSpec:
     """Register the FB/FF method with config ``fields`` changed as method ``name`` (an ablation,
     a study's variant): seed-batched like the method, listed by ``fffb methods``."""
     return register(name, _fffb_factory, modes=FFFBAgent.modes, description=description,
-                    config_class=FFFBConfig, defaults=fields)  # fmt: skip
+                    config_class=FFFBConfig, defaults=fields, batched=BatchedFFFB,
+                    batched_kernels=KERNELS)  # fmt: skip
 
 
 for _name, _description, _defaults in (
@@ -336,13 +362,25 @@ def _baseline_factory(agent_class: type, config_class: type) -> Factory:
     return factory
 
 
-for _name, _agent, _config, _description in (
-    ("actor-critic", ActorCriticAgent, ActorCriticConfig,
+def _batched_actor_critic(observation_size, action_low, action_high, seeds, config, *,
+                          fused: bool, compiled: bool, device):  # fmt: skip
+    if compiled:
+        raise ValueError(
+            "the actor-critic baselines have no compiled program (fffb.compiled is the FB/FF "
+            "method's): use the eager or fused kernels"
+        )
+    return BatchedActorCritic(observation_size, action_low, action_high, seeds, config,
+                              fused=fused, device=device)  # fmt: skip
+
+
+for _name, _agent, _config, _batched, _description in (
+    ("actor-critic", ActorCriticAgent, ActorCriticConfig, _batched_actor_critic,
      "baseline: online actor-critic, Student-t pi(a|s) and V(s) (section 2.1, eq. 1-3)"),
-    ("time-augmented", TimeAugmentedAgent, TimeAugmentedConfig,
+    ("time-augmented", TimeAugmentedAgent, TimeAugmentedConfig, _batched_actor_critic,
      "baseline: actor-critic with the elapsed time t / T_max in the state (Musial et al.)"),
-    ("lstm", LSTMAgent, LSTMConfig,
+    ("lstm", LSTMAgent, LSTMConfig, None,
      "baseline: recurrent actor-critic, LSTM over (s, previous a), truncated BPTT"),
 ):  # fmt: skip
     register(_name, _baseline_factory(_agent, _config), modes=_agent.modes,
-             description=_description, config_class=_config)  # fmt: skip
+             description=_description, config_class=_config, batched=_batched,
+             batched_kernels=("eager", "fused") if _batched else ())  # fmt: skip

@@ -34,7 +34,10 @@ def test_kernels_follow_fffb_kernels(monkeypatch):
         monkeypatch.setenv("FFFB_KERNELS", value)
         expected = "eager" if torch.backends.cpu.get_cpu_capability() == "DEFAULT" else value
         assert methods.kernels("fffb") == expected
-        assert methods.kernels("actor-critic") == "eager"  # one seed per process, unbatched
+        # the batched baselines have no compiled program: the fused kernels stand in for it
+        baseline = "fused" if expected == "compiled" else expected
+        assert methods.kernels("actor-critic") == methods.kernels("time-augmented") == baseline
+        assert methods.kernels("lstm") == "eager"  # one seed per process, unbatched
     monkeypatch.setenv("FFFB_KERNELS", "fast")
     with pytest.raises(ValueError, match="valid values are eager, fused, compiled"):
         methods.kernels("fffb")

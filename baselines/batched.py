@@ -1,0 +1,598 @@
+"""What the seed-batched baselines share: :class:`BatchedOnline`, N independent seeds of one
+online actor-critic stepped together, with the update of eq. 1-3 (``baselines.common``) on
+seed-batched buffers.
+
+Parameters, optimizer state, traces and V's target carry a leading seed dimension N in the
+method's layout (:class:`fffb.method.BatchedFFFB`: rows of flat [N, P] buffers viewed per tensor),
+each layer is one batched product for all seeds, and one ``autograd.grad`` of the sum over seeds
+puts each seed's gradient in its own row (seeds share no parameter). Each seed draws from its own
+generator in a single-seed run's order, and every part is batch-invariant (:mod:`fffb.invariant`,
+:mod:`fffb.blas`), so a seed gives the same numbers alone (N = 1, the registry's one-seed agent)
+and in any group. A subclass builds the networks and computes, per step, V and pi at the current
+input and the next (:class:`baselines.actor_critic.BatchedActorCritic`,
+:class:`baselines.lstm.BatchedLSTM`); this class does the rest.
+
+The update, per seed (:meth:`BatchedOnline._learn`): delta = r~ + gamma V_target(s') - V(s)
+(eq. 1; 0 for V_target at a terminal state); with traces g = grad(V + ln pi), the trace decay
+from the divergence of V and pi at this input since the last update (KL + 0.5 (V - V_old)^2),
+grad = -delta e2 (fffb.traces); without, grad(0.5 delta^2 - delta ln pi) (eq. 2-3); then
+td-AmsProp (with a subclass's per-tensor step factors) and the t-soft update of V's target.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from baselines.common import seed_of
+from fffb import distributions as dist
+from fffb.agent import Agent, action_bounds, squash_action
+from fffb.method import BatchedParts, column, flat_views
+from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
+from fffb.traces import BatchedTraces, BatchedTSoft
+
+__all__ = ["METRICS", "BatchedOnline", "OneSeed"]
+
+#: the metrics of a step (those of ``baselines.common.OnlineActorCriticBase.learn``)
+METRICS = ("delta", "value", "loss_value", "loss_policy", "log_pi", "H_pi", "scale", "dof",
+           "trace_decay", "divergence")  # fmt: skip
+
+
+class BatchedOnline:
+    """N seeds of one online actor-critic (see the module docstring). ``act(obs[N, obs_size])``
+    -> env actions [N, act_size]; ``observe(obs, action, reward[N], next_obs, terminated[N],
+    truncated[N], live)`` -> metrics, name -> float64 array [N]. A seed whose ``live`` entry is
+    False neither draws nor changes. ``seed_state(i)`` is seed i's state alone, the one-seed
+    agent's (N = 1), and ``load_seed_state(i, state)`` puts one back.
+
+    A subclass sets :attr:`config_types`, :attr:`parts` names and ``key_size`` (the size of the
+    input that identifies a step's state, for the trace decay), builds its networks in
+    :meth:`_networks` (``value`` first: its parameters lead the flat buffer), adds its per-seed
+    tensors in :meth:`_rows` and clears them in :meth:`_reset_rows`, and implements ``act`` and
+    ``_observe``.
+    """
+
+    modes = ("composed",)
+    sampled_metrics: frozenset[str] = frozenset()
+    #: the config classes this learner takes (exactly; a subclass's config is another method)
+    config_types: tuple[type, ...] = ()
+    #: the networks' MLP parts, for fffb.method.BatchedParts (a body and a linear head each)
+    part_names = ("value", "policy")
+    key_size: int
+
+    def __init__(
+        self,
+        observation_size: int,
+        action_low: np.ndarray,
+        action_high: np.ndarray,
+        seeds: list[int],
+        config,
+        *,
+        keep_modules: bool = False,
+        fused: bool = False,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        name = type(self).__name__
+        if type(config) not in self.config_types:
+            valid = ", ".join(c.__name__ for c in self.config_types)
+            raise TypeError(f"{name} takes a config of class {valid}; got {type(config).__name__}")
+        self.cfg = cfg = config
+        self.device = dev = torch.device(device)
+        if dev.type != "cpu" and cfg.optimizer == "tlaprop":
+            raise ValueError("optimizer='tlaprop' (the reference) runs on the CPU only")
+        self.fused = fused  # fffb.fused kernels for the traces and td-AmsProp (a speed option)
+        self.action_low, self.action_high, self.action_dtype = action_bounds(
+            action_low, action_high
+        )
+        self.obs_size, self.act_size = int(observation_size), self.action_low.size
+        self.seeds = [int(s) for s in seeds]
+        self.n = n = len(self.seeds)
+        if n < 1:
+            raise ValueError(f"{name} needs at least one seed")
+        # as the one-seed baselines: one stream for the initial weights, one for the draws
+        modules, self.gens, self._sample_seqs = [], [], []
+        for seed in self.seeds:
+            init_seq, sample_seq = np.random.SeedSequence(seed).spawn(2)
+            init_gen = torch.Generator().manual_seed(seed_of(init_seq))
+            with torch.random.fork_rng(devices=[]), torch.device("cpu"):
+                modules.append(self._networks(init_gen))
+            self.gens.append(torch.Generator().manual_seed(seed_of(sample_seq)))
+            self._sample_seqs.append(sample_seq)
+        self._template = template = modules[0]
+        named = list(template.named_parameters())
+        self.param_names = [k for k, _ in named]
+        self.param_shapes = [tuple(p.shape) for _, p in named]
+        self.n_value_tensors = len(list(template.value.parameters()))
+        if not self.param_names[0].startswith("value."):
+            raise RuntimeError("the value net must be the first child of the networks")
+        self.layout = SegmentLayout([p.numel() for _, p in named])
+        self.value_layout = SegmentLayout(self.layout.numels[: self.n_value_tensors])
+        self.n_value = self.value_layout.numel
+        self.flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
+                                 for m in modules]).to(dev)  # fmt: skip  # [N, P]
+        self.grad = torch.zeros_like(self.flat)
+        self.flat_target = self.flat[:, : self.n_value].clone()  # t-soft target of V
+        self.modules = modules if keep_modules else None
+        self._bind()
+        if cfg.optimizer == "tlaprop":
+            if n != 1 or not keep_modules:
+                raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
+            self._bind_modules(0)
+            self.optimizer = TLaPropAdapter(
+                _Params(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
+                betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
+            )  # fmt: skip
+        else:
+            self.optimizer = BatchedTDAmsProp(
+                self.flat, self.grad, self.layout, lr=cfg.lr, k_dof=cfg.k_dof, betas=cfg.betas,
+                eps=cfg.eps, amsgrad=cfg.amsgrad, fused=fused,
+            )  # fmt: skip
+        self.target = BatchedTSoft(self.flat[:, : self.n_value], self.flat_target,
+                                   self.value_layout, cfg.target_tau, cfg.target_nu)  # fmt: skip
+        self.traces = BatchedTraces(n, self.layout.numel, cfg.gamma, cfg.lambda_max1,
+                                    cfg.lambda_max2, cfg.kappa, dev)  # fmt: skip
+        #: columns [lo, hi) of the flat buffer whose td-AmsProp step is multiplied by a factor
+        self.scaled: list[tuple[int, int, float]] = []
+        a = self.act_size
+        # every other per-seed tensor, by name (state dicts, select, waiting seeds use them all)
+        self.rows: dict[str, torch.Tensor] = {
+            "last_a": torch.zeros(n, 1, a, device=dev),  # what act drew (unbounded), for observe
+            "has_last": torch.zeros(n, dtype=torch.bool, device=dev),
+            # V and pi at the last update's next input, before it, for the trace decay
+            "base.key": torch.zeros(n, 1, self.key_size, device=dev),
+            "base.v": torch.zeros(n, 1, device=dev),
+            **{f"base.{k}": torch.ones(n, 1, a, device=dev) for k in ("df", "loc", "scale")},
+            "has_base": torch.zeros(n, dtype=torch.bool, device=dev),
+            **self._rows(),
+        }
+
+    # ------------------------------------------------------------------ subclass parts
+    def _networks(self, gen: torch.Generator) -> nn.Module:
+        raise NotImplementedError
+
+    def _rows(self) -> dict[str, torch.Tensor]:
+        """The subclass's per-seed tensors (leading dimension N) and their initial values."""
+        return {}
+
+    def _reset_rows(self, idx) -> None:
+        """Episode start of rows ``idx`` for the subclass's tensors."""
+
+    @property
+    def agent_class(self) -> type[Agent]:
+        """The single-seed agent a row behaves as (``fffb.agent.BatchedAgent``)."""
+        raise NotImplementedError
+
+    def scale_step(self, names: list[str], factor: float) -> None:
+        """Multiply td-AmsProp's step of the parameters ``names`` (contiguous in the flat buffer,
+        e.g. one module's) by ``factor``: their learning rate is lr * factor."""
+        ids = sorted(self.param_names.index(k) for k in names)
+        if not ids or ids != list(range(ids[0], ids[0] + len(ids))):
+            raise ValueError("scale_step needs parameters that are contiguous in the flat buffer")
+        lo = self.layout.offsets[ids[0]]
+        hi = self.layout.offsets[ids[-1]] + self.layout.numels[ids[-1]]
+        if factor != 1.0:
+            self.scaled.append((lo, hi, float(factor)))
+
+    # ------------------------------------------------------------------ buffers and views
+    def _bind(self) -> None:
+        """(Re)build the parameter views of the flat buffers and the batched networks."""
+        params = flat_views(self.flat, self.param_names, self.param_shapes)
+        grads = flat_views(self.grad, self.param_names, self.param_shapes)
+        self.params = {}
+        for name, view in params.items():
+            leaf = nn.Parameter(view)  # shares the flat storage
+            leaf.grad = grads[name]
+            self.params[name] = leaf
+        self._grad_views = list(grads.values())
+        self._scratch = None
+        k = self.n_value_tensors
+        target = flat_views(self.flat_target, self.param_names[:k], self.param_shapes[:k])
+        self.parts = BatchedParts(self._template, self.params, {}, self.cfg, self.part_names)
+        self.target_parts = BatchedParts(self._template, {**self.params, **target}, {},
+                                         self.cfg, self.part_names)  # fmt: skip
+
+    def _bind_modules(self, i: int) -> None:
+        """Make seed i's nn.Module copy (kept for N = 1) view row i of the flat buffers."""
+        offset = 0
+        for p, shape in zip(self.modules[i].parameters(), self.param_shapes, strict=True):
+            size = math.prod(shape)
+            p.data = self.flat[i, offset : offset + size].view(shape)
+            p.grad = self.grad[i, offset : offset + size].view(shape)
+            offset += size
+
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        """Every per-seed state tensor (leading dimension N), by name; live references."""
+        out = {"flat": self.flat, "flat_target": self.flat_target, **self.rows}
+        for prefix, obj in (("opt", self.optimizer), ("target", self.target),
+                            ("traces", self.traces)):  # fmt: skip
+            for k in getattr(obj, "STATE", ()):
+                out[f"{prefix}.{k}"] = getattr(obj, k)
+        return out
+
+    # ------------------------------------------------------------------ episodes and acting
+    def reset(self, index=None, seed: int | None = None) -> None:
+        """Episode start for seeds ``index`` (all by default): the traces and the subclass's
+        episode state restart. An episode ``seed`` reseeds their generators, so this episode's
+        draws are reproducible alone."""
+        rows = range(self.n) if index is None else np.atleast_1d(index).tolist()
+        if seed is not None:
+            for i in rows:
+                seq = np.random.SeedSequence(self._sample_seqs[i].entropy, spawn_key=(1, int(seed)))
+                self.gens[i].manual_seed(seed_of(seq))
+        idx = slice(None) if index is None else self._index(rows)
+        self.traces.reset(idx)
+        self.rows["has_last"][idx] = False
+        self.rows["has_base"][idx] = False
+        self._reset_rows(idx)
+
+    def check_mode(self, mode: str) -> None:
+        if mode not in self.modes:
+            raise ValueError(
+                f"{type(self).__name__} does not support mode {mode!r}; valid modes: {self.modes}"
+            )
+
+    def _index(self, rows) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(rows, dtype=np.int64).reshape(-1), device=self.device)
+
+    def _tensor(self, x, dtype, shape) -> torch.Tensor:
+        """An array from the envs (obs, rewards, flags) as a tensor on the learner's device."""
+        return torch.as_tensor(np.asarray(x, dtype=dtype).reshape(shape), device=self.device)
+
+    def _obs(self, obs) -> torch.Tensor:
+        return self._tensor(obs, np.float32, (self.n, 1, self.obs_size))
+
+    def _live(self, live) -> torch.Tensor | None:
+        """None when every seed is live, else the boolean mask [N]."""
+        if live is None:
+            return None
+        live = self._tensor(live, bool, self.n)
+        return None if bool(live.all()) else live
+
+    def _draw(self, pi, deterministic: bool, mask) -> torch.Tensor:
+        """The unbounded actions [N, 1, act]: pi's location (deterministic) or loc + scale y,
+        y ~ t(df) from each live seed's generator, as a single-seed run draws it."""
+        if deterministic:
+            return pi.loc.clone()
+        rows = range(self.n) if mask is None else mask.nonzero().flatten().tolist()
+        shape, cpu = (self.n, 1, self.act_size), torch.device("cpu")
+        x, gamma = torch.zeros(shape, device=cpu), torch.ones(shape, device=cpu)
+        df = pi.df.cpu()  # (no copy on the CPU)
+        for i in rows:
+            x[i], gamma[i] = dist.standard_t_draws(df[i], shape[1:], self.gens[i])
+        y = dist.standard_t_from(pi.df, x.to(self.device), gamma.to(self.device))
+        return pi.loc + pi.scale * y
+
+    def _set(self, name: str, value: torch.Tensor, mask) -> None:
+        """rows[name] = value, on the live rows only when ``mask`` is given."""
+        if mask is None:
+            self.rows[name] = value
+        else:
+            m = mask.view(-1, *([1] * (value.dim() - 1)))
+            self.rows[name] = torch.where(m, value, self.rows[name])
+
+    def _to_env(self, a: torch.Tensor) -> np.ndarray:
+        return squash_action(a[:, 0].double().cpu().numpy(), self.action_low, self.action_high,
+                             self.cfg.action_squash, self.action_dtype)  # fmt: skip
+
+    # ------------------------------------------------------------------ learning
+    def observe(self, obs, action, reward, next_obs, terminated, truncated, live=None):
+        """One online update of every live seed; metrics name -> float64 array [N] (rows of
+        seeds that wait are computed but their state is left unchanged)."""
+        mask = self._live(live)
+        need = self.rows["has_last"] if mask is None else self.rows["has_last"][mask]
+        if not bool(need.all()):
+            raise RuntimeError("observe() needs the act() of the same step first")
+        saved = None
+        if mask is not None:  # keep the waiting seeds' rows, put them back after the update
+            dead = (~mask).nonzero().flatten()
+            saved = {k: v[dead].clone() for k, v in self._state_tensors().items()}
+        try:
+            return self._observe(obs, reward, next_obs, terminated)
+        finally:
+            if saved is not None:
+                tensors = self._state_tensors()
+                for k, v in saved.items():
+                    tensors[k][dead] = v
+
+    def _observe(self, obs, reward, next_obs, terminated) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def _learn(self, key, values, v_next, pis, reward, terminated, next_key):
+        """One update from V at (s, s') ``values`` [N, 2] and pi at both ``pis`` [N, 2, act]
+        (column 0 with graph; column 1, before the update, kept for the next trace decay), the
+        target's V(s') ``v_next`` [N, 1], the step's ``reward`` and ``terminated`` (as the envs
+        give them) and the inputs that identify s and s' (``key``, ``next_key``: [N, 1, k])."""
+        cfg, n = self.cfg, self.n
+        terminated = self._tensor(terminated, bool, n)
+        reward = self._tensor(reward, np.float64, (n, 1))
+        v_next = v_next.masked_fill(terminated[:, None], 0.0)  # V(s') = 0 at a terminal state
+        v, pi = values[:, :1], column(pis, 0)
+        delta = (cfg.reward_multiplier * reward).float() + cfg.gamma * v_next - v.detach()  # eq. 1
+        log_pi = dist.log_prob(pi, self.rows["last_a"])  # [N, 1]
+
+        # trace decay: how far the last update moved V and pi at this input
+        div = torch.zeros(n, 1, device=self.device)
+        if cfg.traces:
+            same = self.rows["has_base"] & (self.rows["base.key"] == key).flatten(1).all(1)
+            if bool(same.any()):
+                old = dist.student_t(*(self.rows[f"base.{k}"] for k in ("df", "loc", "scale")))
+                with torch.no_grad():  # a statistic, no gradient
+                    full = (dist.kl_approx(pi, old)
+                            + 0.5 * (v.detach() - self.rows["base.v"]).square())  # fmt: skip
+                div = torch.where(same[:, None], full, 0.0)
+
+        leaves = list(self.params.values())
+        if cfg.traces:  # g_t = grad(V + ln pi); grad = -delta e2 (eq. 2-3 through the traces)
+            decay = self.traces.decay(div[:, 0])
+            parts = torch.autograd.grad((v + log_pi).sum(), leaves, allow_unused=True)
+            tr, neg_delta = self.traces, (-delta[:, 0].double()).float()[:, None]
+            if self.fused:  # one pass for the traces and grad = 0 grad - delta e2 (fffb.fused)
+                from fffb import fused
+
+                g = self._write(parts, scratch=True)
+                self.grad.zero_()
+                fused.gradient(g, self.grad, tr.e1, tr.e2,
+                               (tr.gamma * tr.lambda1 * decay).float()[:, None],
+                               (tr.gamma * tr.lambda2 * decay).float()[:, None],
+                               torch.zeros(n, 1, device=self.device), neg_delta, False)  # fmt: skip
+            else:
+                e2 = tr.update(self._write(parts), decay)
+                torch.mul(e2, neg_delta, out=self.grad)
+        else:
+            decay = torch.ones(n, dtype=torch.float64, device=self.device)
+            loss = 0.5 * (delta + v.detach() - v).square() - delta * log_pi
+            self._write(torch.autograd.grad(loss.sum(), leaves, allow_unused=True))
+        before = [self.flat[:, lo:hi].clone() for lo, hi, _ in self.scaled]
+        self.optimizer.step()  # td-AmsProp
+        for (lo, hi, factor), old in zip(self.scaled, before, strict=True):
+            self.flat[:, lo:hi].sub_(old).mul_(factor).add_(old)  # old + factor * step
+        self.target.update()  # t-soft update of V_target
+        # own copies: a waiting seed's row is written back into them (observe)
+        self.rows.update({"base.key": next_key.contiguous(),
+                          "base.v": values[:, 1:].detach().contiguous(),
+                          **{f"base.{k}": getattr(pis, k)[:, 1:].detach().contiguous()
+                             for k in ("df", "loc", "scale")}})  # fmt: skip
+        self.rows["has_base"] = torch.ones_like(self.rows["has_base"])
+        self.rows["has_last"] = torch.zeros_like(self.rows["has_last"])
+        first = lambda x: x.detach().reshape(n, -1)[:, :1].double()  # noqa: E731
+        out = torch.cat([first(x) for x in (
+            delta, v, 0.5 * delta.square(), -delta * log_pi.detach(), log_pi, dist.entropy(pi),
+            pi.scale, pi.df, decay, div,
+        )], dim=1).cpu().numpy()  # fmt: skip
+        return {name: out[:, j] for j, name in enumerate(METRICS)}
+
+    def _write(self, parts, scratch: bool = False) -> torch.Tensor:
+        """Copy the per-tensor gradients of one autograd.grad call into the flat gradient buffer
+        (or, ``scratch``, into a scratch [N, P] buffer kept while the batch's shape is), and
+        return that buffer."""
+        views = self._grad_views
+        if scratch:
+            if self._scratch is None:
+                self._scratch = torch.empty_like(self.grad)
+                self._scratch_views = list(
+                    flat_views(self._scratch, self.param_names, self.param_shapes).values()
+                )
+            views = self._scratch_views
+        for view, part in zip(views, parts, strict=True):
+            view.zero_() if part is None else view.copy_(part)
+        return self._scratch if scratch else self.grad
+
+    # ------------------------------------------------------------------ state
+    def is_finite(self, rows=None) -> np.ndarray:
+        """Per seed (of ``rows``, default all): False when any floating state tensor of that seed
+        holds NaN or Inf."""
+        idx = self._index(range(self.n) if rows is None else rows)
+        ok = torch.ones(len(idx), dtype=torch.bool, device=self.device)
+        for v in self._state_tensors().values():
+            if v.is_floating_point():
+                ok &= torch.isfinite(v[idx]).reshape(len(idx), -1).all(1)
+        return ok.cpu().numpy()
+
+    def subset(self, index):
+        """A new group of seeds ``index`` (copies of their state; the generators are shared, so
+        :meth:`assign` of the subset back is all it takes to merge)."""
+        other = copy.copy(self)
+        for name in ("optimizer", "target", "traces"):
+            setattr(other, name, copy.copy(getattr(self, name)))
+        other.rows = dict(self.rows)
+        other.select(index)
+        return other
+
+    def assign(self, index, other, rows=None) -> None:
+        """Write ``other``'s seeds (all, or its ``rows``) into this group's rows ``index``."""
+        index = [int(i) for i in np.atleast_1d(index)]
+        rows = list(range(other.n)) if rows is None else [int(r) for r in np.atleast_1d(rows)]
+        idx, src_idx = self._index(index), other._index(rows)
+        src = other._state_tensors()
+        for k, v in self._state_tensors().items():
+            v[idx] = src[k][src_idx]
+        for i, r in zip(index, rows, strict=True):
+            if self.gens[i] is not other.gens[r]:
+                self.gens[i].set_state(other.gens[r].get_state())
+
+    def select(self, index) -> None:
+        """Keep only seeds ``index`` (in that order): the others leave the group."""
+        index = [int(i) for i in np.atleast_1d(index)]
+        idx = self._index(index)
+        self.seeds = [self.seeds[i] for i in index]
+        self.gens = [self.gens[i] for i in index]
+        self._sample_seqs = [self._sample_seqs[i] for i in index]
+        if self.modules is not None:
+            self.modules = [self.modules[i] for i in index]
+        self.n = len(index)
+        self.flat = self.flat[idx].contiguous()
+        self.grad = torch.zeros_like(self.flat)
+        self.flat_target = self.flat_target[idx].contiguous()
+        self.rows = {k: v[idx] for k, v in self.rows.items()}
+        for obj in (self.optimizer, self.target, self.traces):
+            for k in obj.STATE:
+                setattr(obj, k, getattr(obj, k)[idx].contiguous())
+        self.optimizer.param, self.optimizer.grad = self.flat, self.grad
+        self.target.source, self.target.target = self.flat[:, : self.n_value], self.flat_target
+        self._bind()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Every state tensor, on the CPU (a checkpoint loads anywhere)."""
+        tensors = {k: v.detach().cpu().clone() for k, v in self._state_tensors().items()}
+        tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
+        state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
+        if isinstance(self.optimizer, TLaPropAdapter):
+            state["optimizer"] = copy.deepcopy(self.optimizer.state_dict())
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._check_format(state)
+        if int(state["n"]) != self.n:
+            raise ValueError(f"state of {state['n']} seeds for a group of {self.n}")
+        for i in range(self.n):
+            self._load_row(i, state, i)
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+
+    def seed_state(self, i: int) -> dict[str, Any]:
+        """Seed i's state alone (the one-seed agent's, N = 1), on the CPU."""
+        tensors = {k: v[i : i + 1].detach().cpu().clone() for k, v in self._state_tensors().items()}
+        tensors["generator"] = self.gens[i].get_state()[None]
+        return {"config": self.cfg.to_dict(), "n": 1, "tensors": tensors}
+
+    def load_seed_state(self, i: int, state: dict[str, Any]) -> None:
+        """Put a one-seed state (:meth:`seed_state`, or the one-seed agent's) into row i."""
+        self._check_format(state)
+        if int(state["n"]) != 1:
+            raise ValueError("load_seed_state takes a one-seed state")
+        self._load_row(i, state, 0)
+
+    def _check_format(self, state: dict[str, Any]) -> None:
+        name = type(self).__name__
+        if not isinstance(state, dict) or "tensors" not in state or "n" not in state:
+            keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(
+                f"not a {name} state (keys {keys}): a one-seed reference's state_dict, or a "
+                "checkpoint of the one-seed agent from before it was the seed-batched one's "
+                "N = 1 case, has another layout"
+            )
+        missing = sorted(set(self._state_tensors()) - set(state["tensors"]))
+        if missing:
+            raise ValueError(f"not a {name} state of this configuration: it lacks {missing}")
+
+    def _load_row(self, i: int, state: dict[str, Any], j: int) -> None:
+        tensors = state["tensors"]
+        for k, v in self._state_tensors().items():
+            v[i] = tensors[k][j].detach()
+        self.gens[i].set_state(tensors["generator"][j].clone())
+
+    def policy_state(self, i: int) -> dict[str, Any]:
+        """Seed i's acting state: its parameters (the policy acts; V's are kept too, a few kB)."""
+        return {"flat": self.flat[i].detach().cpu().clone()}
+
+    def load_policy_state(self, i: int, state: dict[str, Any]) -> None:
+        """Put a :meth:`policy_state` into row i (values copied: every view stays valid)."""
+        if set(state) != {"flat"}:
+            raise ValueError(f"policy state has {sorted(state)}, this agent needs ['flat']")
+        if tuple(state["flat"].shape) != tuple(self.flat[i].shape):
+            raise ValueError(
+                f"policy state 'flat' has shape {tuple(state['flat'].shape)}, this agent's is "
+                f"{tuple(self.flat[i].shape)}: another configuration or task"
+            )
+        self.flat[i].copy_(state["flat"])
+
+
+class _Params:
+    """A list of parameters, as the TLaProp adapter expects (``.params``)."""
+
+    def __init__(self, params) -> None:
+        self.params = params
+
+
+class _FlatRow:
+    """Row 0 of the flat buffers as a FlatParams-like view (``flat``, ``grad``, ``params``)."""
+
+    def __init__(self, core: BatchedOnline) -> None:
+        self.core = core
+
+    flat = property(lambda self: self.core.flat[0])
+    grad = property(lambda self: self.core.grad[0])
+    numel = property(lambda self: self.core.layout.numel)
+    numels = property(lambda self: self.core.layout.numels)
+    params = property(lambda self: list(self.core.modules[0].parameters()))
+
+    def check_views(self) -> None:
+        data = self.core.flat.untyped_storage().data_ptr()
+        grad = self.core.grad.untyped_storage().data_ptr()
+        for p in self.params:
+            if (p.grad is None or p.grad.untyped_storage().data_ptr() != grad
+                    or p.untyped_storage().data_ptr() != data):  # fmt: skip
+                raise RuntimeError("a parameter's data or grad no longer views the flat buffers")
+
+
+class OneSeed(Agent):
+    """The one-seed :class:`fffb.Agent` of a :class:`BatchedOnline` (``batched_class``): its
+    N = 1 case (same code). ``nets`` is the seed's nn.Module copy, whose parameters view the
+    batched buffers (for inspection), ``target_value`` V's target likewise."""
+
+    modes = ("composed",)
+    batched_class: type[BatchedOnline]
+    config_class: type
+
+    def __init__(
+        self,
+        observation_size: int,
+        action_low: np.ndarray,
+        action_high: np.ndarray,
+        seed: int = 0,
+        config=None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        cfg = config if config is not None else self.config_class()
+        if type(cfg) is not self.config_class:
+            raise TypeError(f"{type(self).__name__} takes a config of class "
+                            f"{self.config_class.__name__}; got {type(cfg).__name__}")  # fmt: skip
+        self.core = core = self.batched_class(observation_size, action_low, action_high, [seed],
+                                              cfg, keep_modules=True, device=device)  # fmt: skip
+        self.cfg, self.seed = core.cfg, seed
+        self.action_low, self.action_high = core.action_low, core.action_high
+        self.action_dtype, self.obs_size, self.act_size = (core.action_dtype, core.obs_size,
+                                                           core.act_size)  # fmt: skip
+        core._bind_modules(0)
+        self.nets = core.modules[0]
+        self.target_value = copy.deepcopy(self.nets.value).requires_grad_(False)
+        offset = 0
+        for p in self.target_value.parameters():
+            p.data = core.flat_target[0, offset : offset + p.numel()].view(p.shape)
+            offset += p.numel()
+        self.flat = _FlatRow(core)
+        self.optimizer, self.traces, self.target = core.optimizer, core.traces, core.target
+
+    gen = property(lambda self: self.core.gens[0])
+
+    def reset(self, seed: int | None = None) -> None:
+        self.core.reset(seed=seed)
+
+    def act(
+        self, obs: np.ndarray, mode: str = "composed", deterministic: bool = False
+    ) -> np.ndarray:
+        return self.core.act(np.asarray(obs)[None], mode, deterministic)[0]
+
+    def observe(self, obs, action, reward, next_obs, terminated, truncated) -> dict[str, float]:
+        m = self.core.observe(np.asarray(obs)[None], None, [reward], np.asarray(next_obs)[None],
+                              [terminated], [truncated])  # fmt: skip
+        return {k: float(v[0]) for k, v in m.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.core.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.core.load_state_dict(state)
+        self.flat.check_views()
+
+    def policy_state(self) -> dict[str, Any]:
+        return self.core.policy_state(0)
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        self.core.load_policy_state(0, state)
+        self.flat.check_views()
