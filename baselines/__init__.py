@@ -16,12 +16,13 @@ from __future__ import annotations
 
 from baselines.actor_critic import ActorCriticAgent, BatchedActorCritic, TimeAugmentedAgent
 from baselines.config import ActorCriticConfig, LSTMConfig, TimeAugmentedConfig
-from baselines.lstm import LSTMAgent
+from baselines.lstm import BatchedLSTM, LSTMAgent
 
 __all__ = [
     "ActorCriticAgent",
     "ActorCriticConfig",
     "BatchedActorCritic",
+    "BatchedLSTM",
     "LSTMAgent",
     "LSTMConfig",
     "TimeAugmentedAgent",

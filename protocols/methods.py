@@ -28,7 +28,6 @@ import numpy as np
 from baselines import (
     ActorCriticAgent,
     ActorCriticConfig,
-    BatchedActorCritic,
     LSTMAgent,
     LSTMConfig,
     TimeAugmentedAgent,
@@ -286,8 +285,8 @@ def _fffb_factory(observation_size, action_low, action_high, seed, **overrides) 
 
 def batchable(name: str) -> bool:
     """True for methods with a seed-batched implementation (the FB/FF method, its ablations and
-    ``actor-critic`` / ``time-augmented``, with the default optimizer); the others (``lstm``)
-    run one seed per process."""
+    the baselines, with the default optimizer); a plugin's method registered without one runs
+    one seed per process."""
     return _spec(name).batched is not None
 
 
@@ -311,7 +310,8 @@ def make_batched(name: str, observation_space: Any, action_space: Any, seeds,
                  fused: bool | None = None, compiled: bool | None = None, device=None,
                  **overrides):  # fmt: skip
     """The seed-batched implementation (:class:`fffb.method.BatchedFFFB`,
-    :class:`baselines.actor_critic.BatchedActorCritic`) of ``seeds`` for a batchable method
+    :class:`baselines.actor_critic.BatchedActorCritic`, :class:`baselines.lstm.BatchedLSTM`) of
+    ``seeds`` for a batchable method
     (row i behaves as ``make(name, ..., seed=seeds[i], **overrides)``); ``fused``
     (fffb.fused) and ``compiled`` (fffb.compiled), None: :func:`kernels`'s choice; ``device``,
     None: :func:`fffb.device.default_device`)."""
@@ -362,25 +362,32 @@ def _baseline_factory(agent_class: type, config_class: type) -> Factory:
     return factory
 
 
-def _batched_actor_critic(observation_size, action_low, action_high, seeds, config, *,
-                          fused: bool, compiled: bool, device):  # fmt: skip
-    if compiled:
-        raise ValueError(
-            "the actor-critic baselines have no compiled program (fffb.compiled is the FB/FF "
-            "method's): use the eager or fused kernels"
-        )
-    return BatchedActorCritic(observation_size, action_low, action_high, seeds, config,
-                              fused=fused, device=device)  # fmt: skip
+def _batched(learner: type) -> Callable[..., Any]:
+    """The registry's builder of a batched baseline ``learner`` (no compiled program)."""
+
+    def build(observation_size, action_low, action_high, seeds, config, *, fused: bool,
+              compiled: bool, device):  # fmt: skip
+        if compiled:
+            raise ValueError(
+                "the baselines have no compiled program (fffb.compiled is the FB/FF method's): "
+                "use the eager or fused kernels"
+            )
+        return learner(observation_size, action_low, action_high, seeds, config, fused=fused,
+                       device=device)  # fmt: skip
+
+    build.__name__ = f"make_{learner.__name__}"
+    return build
 
 
-for _name, _agent, _config, _batched, _description in (
-    ("actor-critic", ActorCriticAgent, ActorCriticConfig, _batched_actor_critic,
+for _name, _agent, _config, _description in (
+    ("actor-critic", ActorCriticAgent, ActorCriticConfig,
      "baseline: online actor-critic, Student-t pi(a|s) and V(s) (section 2.1, eq. 1-3)"),
-    ("time-augmented", TimeAugmentedAgent, TimeAugmentedConfig, _batched_actor_critic,
+    ("time-augmented", TimeAugmentedAgent, TimeAugmentedConfig,
      "baseline: actor-critic with the elapsed time t / T_max in the state (Musial et al.)"),
-    ("lstm", LSTMAgent, LSTMConfig, None,
+    ("lstm", LSTMAgent, LSTMConfig,
      "baseline: recurrent actor-critic, LSTM over (s, previous a), truncated BPTT"),
 ):  # fmt: skip
     register(_name, _baseline_factory(_agent, _config), modes=_agent.modes,
-             description=_description, config_class=_config, batched=_batched,
-             batched_kernels=("eager", "fused") if _batched else ())  # fmt: skip
+             description=_description, config_class=_config,
+             batched=_batched(_agent.batched_class),
+             batched_kernels=("eager", "fused"))  # fmt: skip

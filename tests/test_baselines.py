@@ -156,7 +156,7 @@ def test_lstm_action_depends_on_the_history():
 def test_lstm_window_bounds_the_backpropagation():
     agent = make("lstm", window=4)
     drive(agent, stream(10))
-    assert len(agent.inputs) == len(agent.starts) == 4  # the last K inputs, K = window
+    assert int(agent.core.rows["count"][0]) == 4  # the last K inputs, K = window
     # the gradient reaches the LSTM through the window: its input weights received one
     assert agent.nets.lstm.weight_ih_l0.grad.abs().sum() > 0
 
@@ -182,8 +182,9 @@ def test_lstm_trunk_learns_at_the_scaled_rate(shared):
     assert steps[0][mask].abs().sum() > 0 and steps[0][~mask].abs().sum() > 0
     with pytest.raises(ValueError, match="lstm_lr_scale must be > 0"):
         make("lstm", lstm_lr_scale=0.0)
+    heads = [k for k in agent.core.param_names if k.startswith(("value.", "policy."))]
     with pytest.raises(ValueError, match="contiguous"):  # value head + policy head: a gap
-        agent.scale_step([*agent.nets.value.parameters(), *agent.nets.policy.parameters()], 0.5)
+        agent.core.scale_step(heads, 0.5)
 
 
 # ------------------------------------------------------------------ the update (eq. 1-3)

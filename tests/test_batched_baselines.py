@@ -1,7 +1,8 @@
-"""The seed-batched ``actor-critic`` / ``time-augmented`` (``BatchedActorCritic``): one seed is its
-readable reference (``ActorCriticReference``) bit for bit, a seed computes the same alone and in
-any group (waiting, resetting), its state moves between groups, and the registry runs every seed
-of these two methods through it."""
+"""The seed-batched baselines (``baselines.batched``): ``actor-critic`` / ``time-augmented``
+(``BatchedActorCritic``), one seed of which is its readable reference (``ActorCriticReference``)
+bit for bit, and ``lstm`` (``BatchedLSTM``), which follows ``LSTMReference`` to float32 rounding;
+for each a seed computes the same alone and in any group (waiting, resetting), its state moves
+between groups, and the registry runs every seed of these methods through it."""
 
 import io
 
@@ -17,7 +18,8 @@ from baselines.actor_critic import (
     TimeAugmentedAgent,
     TimeAugmentedReference,
 )
-from baselines.config import ActorCriticConfig, TimeAugmentedConfig
+from baselines.config import ActorCriticConfig, LSTMConfig, TimeAugmentedConfig
+from baselines.lstm import BatchedLSTM, LSTMAgent, LSTMReference
 from protocols import methods
 
 OBS, ACT = Box(-np.inf, np.inf, (5,), np.float32), Box(-1.0, 1.0, (1,), np.float32)
@@ -27,7 +29,9 @@ CONFIGS = {
     "actor-critic": (ActorCriticConfig, ActorCriticReference, ActorCriticAgent, {}),
     "time-augmented": (TimeAugmentedConfig, TimeAugmentedReference, TimeAugmentedAgent,
                        {"max_episode_steps": T_MAX}),
+    "lstm": (LSTMConfig, LSTMReference, LSTMAgent, {"window": 4}),
 }  # fmt: skip
+ACTOR_CRITIC = ["actor-critic", "time-augmented"]
 
 
 def _config(name, **fields):
@@ -47,7 +51,7 @@ def _stream(steps, n, seed=0):
 
 
 @pytest.mark.parametrize("traces", [True, False])
-@pytest.mark.parametrize("name", sorted(CONFIGS))
+@pytest.mark.parametrize("name", ACTOR_CRITIC)
 def test_one_seed_computes_what_the_reference_computes_bit_for_bit(name, traces):
     """N = 1 of the batched code (the registry's agent) against the one-operation-at-a-time
     reference, over 150 steps with episode ends: every action, metric and parameter equal."""
@@ -70,6 +74,29 @@ def test_one_seed_computes_what_the_reference_computes_bit_for_bit(name, traces)
     assert torch.equal(reference.flat_target.flat, agent.core.flat_target[0])
 
 
+@pytest.mark.parametrize("fields", [{}, {"shared_lstm": False}, {"traces": False}])
+def test_the_lstm_follows_its_reference_to_rounding(fields):
+    """BatchedLSTM writes the LSTM cell out where nn.LSTM calls a fused kernel: over 40 steps
+    with an episode end (windows shorter than K after it), actions and metrics agree with the
+    reference to float32 rounding (then rounding differences grow, as in any online learner)."""
+    cfg = LSTMConfig(window=4, **fields)
+    reference, agent = LSTMReference(5, LOW, HIGH, 3, cfg), LSTMAgent(5, LOW, HIGH, 3, cfg)
+    assert torch.equal(reference.flat.flat, agent.flat.flat)  # the same initial values
+    obs, reward, _, _ = _stream(40, 1)
+    for t in range(40):
+        o, o1, r, end = obs[t, 0], obs[t + 1, 0], float(reward[t, 0]), t == 17
+        a_ref, a = reference.act(o), agent.act(o)
+        np.testing.assert_allclose(a, a_ref, rtol=1e-4, atol=1e-5)
+        m_ref = reference.observe(o, a_ref, r, o1, end, False)
+        m = agent.observe(o, a, r, o1, end, False)
+        for k in ("delta", "value", "log_pi", "H_pi", "divergence"):
+            assert m[k] == pytest.approx(m_ref[k], rel=1e-3, abs=1e-5), (t, k)
+        if end:
+            reference.reset()
+            agent.reset()
+    torch.testing.assert_close(agent.flat.flat, reference.flat.flat, rtol=1e-3, atol=1e-4)
+
+
 def _spaces():
     return OBS, ACT
 
@@ -77,7 +104,8 @@ def _spaces():
 def _run(name, seeds, rows, steps=90, fused=False):
     """Rows ``rows`` of a fixed stream for seeds[rows], as one group; -> (core, actions)."""
     obs, reward, live, ends = _stream(steps, len(seeds))
-    core = BatchedActorCritic(5, LOW, HIGH, [seeds[r] for r in rows], _config(name), fused=fused)
+    core = methods.make_batched(name, OBS, ACT, [seeds[r] for r in rows], fused=fused,
+                                **CONFIGS[name][3])  # fmt: skip
     actions = []
     for t in range(steps):
         lv = live[t, rows]
@@ -90,16 +118,16 @@ def _run(name, seeds, rows, steps=90, fused=False):
     return core, np.stack(actions, axis=1)
 
 
-@pytest.mark.parametrize("fused", [False, True])
-@pytest.mark.parametrize("name", sorted(CONFIGS))
+@pytest.mark.parametrize(("name", "fused"), [(n, False) for n in CONFIGS] + [
+    ("actor-critic", True), ("lstm", True)])  # fmt: skip
 def test_a_seed_computes_the_same_alone_and_in_any_group(name, fused):
     """Four seeds as one group and each alone (the same waits and episode ends): each seed's
     actions and final state are equal bit for bit, with the eager and the fused kernels."""
-    seeds = [0, 1, 2, 3]
-    group, actions = _run(name, seeds, [0, 1, 2, 3], fused=fused)
-    pair, pair_actions = _run(name, seeds, [2, 0], fused=fused)
+    seeds, steps = [0, 1, 2, 3], 40 if name == "lstm" else 90
+    group, actions = _run(name, seeds, [0, 1, 2, 3], steps, fused)
+    pair, pair_actions = _run(name, seeds, [2, 0], steps, fused)
     for k in range(4):
-        alone, alone_actions = _run(name, seeds, [k], fused=fused)
+        alone, alone_actions = _run(name, seeds, [k], steps, fused)
         np.testing.assert_array_equal(alone_actions[0], actions[k])
         for key, v in alone.seed_state(0)["tensors"].items():
             assert torch.equal(v, group.seed_state(k)["tensors"][key]), key
@@ -151,16 +179,14 @@ def test_a_seeds_state_moves_between_groups_and_agents(name):
     assert torch.equal(group.flat[[0, 2]], before[[0, 2]])
 
 
-def test_the_registry_batches_these_two_and_not_the_lstm(monkeypatch):
-    assert methods.batchable("actor-critic") and methods.batchable("time-augmented")
-    assert not methods.batchable("lstm")
+def test_the_registry_batches_every_baseline():
+    assert all(methods.batchable(name) for name in CONFIGS)
+    assert isinstance(methods.make_batched("lstm", *_spaces(), [0, 1]), BatchedLSTM)
     core = methods.make_batched("time-augmented", *_spaces(), [0, 1], max_episode_steps=T_MAX)
     assert isinstance(core, BatchedActorCritic) and core.agent_class is TimeAugmentedAgent
     assert core.state_input(np.zeros((2, 5)), torch.tensor([0, 25]))[:, 0, -1].tolist() == [0, 0.5]
     with pytest.raises(ValueError, match="no compiled program"):
         methods.make_batched("actor-critic", *_spaces(), [0], compiled=True)
-    with pytest.raises(ValueError, match="has no seed-batched implementation"):
-        methods.make_batched("lstm", *_spaces(), [0])
 
 
 def test_a_state_of_another_layout_is_refused_with_what_it_is():
@@ -208,11 +234,12 @@ def test_the_learner_names_the_device_of_every_tensor_it_makes(name):
     fail the first operation that meets a CPU tensor: the numbers equal those of a plain run,
     so the learner can live on another device (``--device``)."""
     small = {"hidden_sizes": (16, 16, 16)}
-    reference = _every_number(
-        BatchedActorCritic(5, LOW, HIGH, [0, 1, 2], _config(name, **small)),
-        np.random.default_rng(0),
-    )
-    learner = BatchedActorCritic(5, LOW, HIGH, [0, 1, 2], _config(name, **small), device="cpu")
+    if name == "lstm":
+        small["lstm_units"] = 8
+    cls = BatchedLSTM if name == "lstm" else BatchedActorCritic
+    reference = _every_number(cls(5, LOW, HIGH, [0, 1, 2], _config(name, **small)),
+                              np.random.default_rng(0))  # fmt: skip
+    learner = cls(5, LOW, HIGH, [0, 1, 2], _config(name, **small), device="cpu")
     torch.set_default_device("meta")
     try:
         moved = _every_number(learner, np.random.default_rng(0))

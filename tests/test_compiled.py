@@ -36,8 +36,8 @@ def test_kernels_follow_fffb_kernels(monkeypatch):
         assert methods.kernels("fffb") == expected
         # the batched baselines have no compiled program: the fused kernels stand in for it
         baseline = "fused" if expected == "compiled" else expected
-        assert methods.kernels("actor-critic") == methods.kernels("time-augmented") == baseline
-        assert methods.kernels("lstm") == "eager"  # one seed per process, unbatched
+        for name in ("actor-critic", "time-augmented", "lstm"):
+            assert methods.kernels(name) == baseline
     monkeypatch.setenv("FFFB_KERNELS", "fast")
     with pytest.raises(ValueError, match="valid values are eager, fused, compiled"):
         methods.kernels("fffb")
