@@ -1,7 +1,7 @@
 """``lstm``: a recurrent actor-critic, trained online with truncated backpropagation through time.
 
 Architecture: x_t = [s_t, u(a_{t-1})] (u = tanh(a/2) of the unbounded previous draw, as the
-method's h^a input; zeros at the episode start) -> one-layer ``torch.nn.LSTM`` (100 units) ->
+method's h^a input; zeros at the episode start) -> one-layer LSTM (100 units, ``nn.LSTM``'s) ->
 h_t; the heads see [s_t, h_t] (``skip_obs``) and are the method's: V = ``fffb.networks.ValueNet``,
 pi = ``fffb.networks.StudentTHead`` (3 x 100, LayerNorm + SiLU). By default one LSTM trunk is
 shared by pi and V; ``shared_lstm=False`` gives V its own LSTM over the same inputs (as
@@ -16,6 +16,11 @@ backpropagated through the K steps. The re-run also gives the outputs at t+1 bef
 for the trace decay (their window starts one step earlier than the next step's re-run: the
 decay also sees that small context shift). The update itself is eq. 1-3 with the method's
 td-AmsProp, adaptive traces and t-soft target (``baselines.common``).
+
+:class:`BatchedLSTM` runs N seeds at once (``baselines.batched``) with the LSTM cell written
+out, the same parameters (an ``nn.LSTM``'s, so the initial values are the reference's); the
+registry's :class:`LSTMAgent` is its N = 1 case. :class:`LSTMReference` is the same algorithm
+on ``torch.nn.LSTM``, one seed at a time, which the tests compare it with (to rounding).
 """
 
 from __future__ import annotations
