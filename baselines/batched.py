@@ -32,7 +32,7 @@ from torch import nn
 from baselines.common import seed_of
 from fffb import distributions as dist
 from fffb.agent import Agent, action_bounds, squash_action
-from fffb.method import BatchedParts, column, flat_views
+from fffb.method import BatchedParts, FlatRow, ParamList, column, flat_views
 from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
@@ -124,7 +124,7 @@ class BatchedOnline:
                 raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
             self._bind_modules(0)
             self.optimizer = TLaPropAdapter(
-                _Params(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
+                ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
                 betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
             )  # fmt: skip
         else:
@@ -502,34 +502,6 @@ class BatchedOnline:
         self.flat[i].copy_(state["flat"])
 
 
-class _Params:
-    """A list of parameters, as the TLaProp adapter expects (``.params``)."""
-
-    def __init__(self, params) -> None:
-        self.params = params
-
-
-class _FlatRow:
-    """Row 0 of the flat buffers as a FlatParams-like view (``flat``, ``grad``, ``params``)."""
-
-    def __init__(self, core: BatchedOnline) -> None:
-        self.core = core
-
-    flat = property(lambda self: self.core.flat[0])
-    grad = property(lambda self: self.core.grad[0])
-    numel = property(lambda self: self.core.layout.numel)
-    numels = property(lambda self: self.core.layout.numels)
-    params = property(lambda self: list(self.core.modules[0].parameters()))
-
-    def check_views(self) -> None:
-        data = self.core.flat.untyped_storage().data_ptr()
-        grad = self.core.grad.untyped_storage().data_ptr()
-        for p in self.params:
-            if (p.grad is None or p.grad.untyped_storage().data_ptr() != grad
-                    or p.untyped_storage().data_ptr() != data):  # fmt: skip
-                raise RuntimeError("a parameter's data or grad no longer views the flat buffers")
-
-
 class OneSeed(Agent):
     """The one-seed :class:`fffb.Agent` of a :class:`BatchedOnline` (``batched_class``): its
     N = 1 case (same code). ``nets`` is the seed's nn.Module copy, whose parameters view the
@@ -565,7 +537,7 @@ class OneSeed(Agent):
         for p in self.target_value.parameters():
             p.data = core.flat_target[0, offset : offset + p.numel()].view(p.shape)
             offset += p.numel()
-        self.flat = _FlatRow(core)
+        self.flat = FlatRow(core)
         self.optimizer, self.traces, self.target = core.optimizer, core.traces, core.target
 
     gen = property(lambda self: self.core.gens[0])

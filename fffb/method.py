@@ -40,7 +40,16 @@ from fffb.networks import (
 from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
-__all__ = ["BatchedFFFB", "BatchedParts", "FFFBAgent", "column", "draw_t", "flat_views"]
+__all__ = [
+    "BatchedFFFB",
+    "BatchedParts",
+    "FFFBAgent",
+    "FlatRow",
+    "ParamList",
+    "column",
+    "draw_t",
+    "flat_views",
+]
 
 
 def _backward(loss: torch.Tensor, retain_graph: bool = False) -> None:
@@ -274,7 +283,7 @@ class BatchedFFFB:
                 raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
             self._bind_modules(0)
             self.optimizer = TLaPropAdapter(
-                _ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
+                ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
                 betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
             )  # fmt: skip
         else:
@@ -953,17 +962,18 @@ def _rsample(d, k: int, gens: list[torch.Generator], rows) -> torch.Tensor:
     return d.loc + d.scale * dist.standard_t_from(d.df, *draws)
 
 
-class _ParamList:
+class ParamList:
     """A list of parameters, as the TLaProp reference adapter expects (``.params``)."""
 
     def __init__(self, params) -> None:
         self.params = params
 
 
-class _FlatRow:
-    """Row 0 of the flat buffers as a FlatParams-like view (``flat``, ``grad``, ``numel``)."""
+class FlatRow:
+    """Row 0 of a seed-batched learner's flat buffers (``core``: ``flat``, ``grad``, ``layout``,
+    ``modules``) as a FlatParams-like view (``flat``, ``grad``, ``numel``): a one-seed agent's."""
 
-    def __init__(self, core: BatchedFFFB) -> None:
+    def __init__(self, core) -> None:
         self.core = core
 
     flat = property(lambda self: self.core.flat[0])
@@ -1030,7 +1040,7 @@ class FFFBAgent(Agent):
             p.data = core.flat_target[0, offset : offset + p.numel()].view(p.shape)
             offset += p.numel()
         self.n_value = core.n_value
-        self.flat = _FlatRow(core)
+        self.flat = FlatRow(core)
         self.optimizer, self.traces, self.temperature = (core.optimizer, core.traces,
                                                          core.temperature)  # fmt: skip
         self.target = core.target
