@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["console", "main"]
 
 
 class UsageError(Exception):
@@ -755,5 +755,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+#: commands that only read results and write files (no worker processes, no Ray, no env):
+#: :func:`console` ends their process without Python's teardown, see there
+READ_ONLY = frozenset({"tasks", "methods", "failures", "report", "export", "status"})
+
+
+def console() -> None:
+    """The ``fffb`` script: :func:`main`, then the exit.
+
+    After a read-only command (:data:`READ_ONLY`), the process ends with ``os._exit`` once its
+    output is flushed. Python's teardown there has nothing left to do but free memory, and it
+    can abort the process: pyarrow's thread pools, started by the parquet reads, are destroyed
+    while a worker thread is still joinable ("terminate called without an active exception",
+    exit status -6 after the command's work and output were complete; apache/arrow#34314, open
+    in pyarrow 26). Other commands exit normally, so that their atexit handlers (Ray,
+    multiprocessing) run.
+    """
+    argv = sys.argv[1:]
+    rc = main(argv)  # bad arguments exit in there, with argparse's message
+    if build_parser().parse_known_args(argv)[0].command in READ_ONLY:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -130,3 +130,37 @@ def test_divergence_stops_the_run_cleanly(tmp_path):
     assert episodes["episode"].tolist() == [0, 1]
     assert episodes["diverged"].tolist() == [False, True]
     assert store.is_done(tmp_path / "run")
+
+
+class Exited(Exception):
+    """What the patched ``os._exit`` raises, with its status."""
+
+
+@pytest.mark.parametrize(
+    ("argv", "hard", "rc"),
+    [
+        (["methods"], True, 0),
+        (["--import", "tasks", "tasks"], True, 0),  # an option's value is not the command
+        (["status", "no-such-store"], True, 2),
+        (["train", "--task", "cartpol", "--episodes", "1"], False, 2),
+    ],
+)
+def test_the_script_ends_read_only_commands_without_teardown(monkeypatch, capsys, argv, hard, rc):
+    from fffb import cli
+
+    def _exit(status):
+        raise Exited(status)
+
+    monkeypatch.setattr(cli.os, "_exit", _exit)
+    monkeypatch.setattr(sys, "argv", ["fffb", *argv])
+    with pytest.raises(Exited if hard else SystemExit) as caught:
+        cli.console()
+    assert (caught.value.args[0] if hard else caught.value.code) == rc
+    commands = cli.build_parser()._subparsers._group_actions[0].choices
+    assert set(cli.READ_ONLY) <= set(commands)  # no misspelt command
+
+
+def test_the_script_reports_a_read_only_commands_status(tmp_path):
+    out = fffb("status", str(tmp_path / "missing"))  # python -m fffb.cli: the script's path
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "missing" in out.stderr
