@@ -32,7 +32,7 @@ from torch import nn
 from baselines.common import seed_of
 from fffb import distributions as dist
 from fffb.agent import Agent, action_bounds, squash_action
-from fffb.method import BatchedParts, FlatRow, ParamList, column, flat_views
+from fffb.method import BatchedParts, OneSeedAgent, ParamList, column, flat_views
 from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
 from fffb.traces import BatchedTraces, BatchedTSoft
 
@@ -502,10 +502,10 @@ class BatchedOnline:
         self.flat[i].copy_(state["flat"])
 
 
-class OneSeed(Agent):
+class OneSeed(OneSeedAgent):
     """The one-seed :class:`fffb.Agent` of a :class:`BatchedOnline` (``batched_class``): its
-    N = 1 case (same code). ``nets`` is the seed's nn.Module copy, whose parameters view the
-    batched buffers (for inspection), ``target_value`` V's target likewise."""
+    N = 1 case (:class:`fffb.method.OneSeedAgent`), whose config must be of ``config_class``
+    (its default when none is given)."""
 
     modes = ("composed",)
     batched_class: type[BatchedOnline]
@@ -524,47 +524,4 @@ class OneSeed(Agent):
         if type(cfg) is not self.config_class:
             raise TypeError(f"{type(self).__name__} takes a config of class "
                             f"{self.config_class.__name__}; got {type(cfg).__name__}")  # fmt: skip
-        self.core = core = self.batched_class(observation_size, action_low, action_high, [seed],
-                                              cfg, keep_modules=True, device=device)  # fmt: skip
-        self.cfg, self.seed = core.cfg, seed
-        self.action_low, self.action_high = core.action_low, core.action_high
-        self.action_dtype, self.obs_size, self.act_size = (core.action_dtype, core.obs_size,
-                                                           core.act_size)  # fmt: skip
-        core._bind_modules(0)
-        self.nets = core.modules[0]
-        self.target_value = copy.deepcopy(self.nets.value).requires_grad_(False)
-        offset = 0
-        for p in self.target_value.parameters():
-            p.data = core.flat_target[0, offset : offset + p.numel()].view(p.shape)
-            offset += p.numel()
-        self.flat = FlatRow(core)
-        self.optimizer, self.traces, self.target = core.optimizer, core.traces, core.target
-
-    gen = property(lambda self: self.core.gens[0])
-
-    def reset(self, seed: int | None = None) -> None:
-        self.core.reset(seed=seed)
-
-    def act(
-        self, obs: np.ndarray, mode: str = "composed", deterministic: bool = False
-    ) -> np.ndarray:
-        return self.core.act(np.asarray(obs)[None], mode, deterministic)[0]
-
-    def observe(self, obs, action, reward, next_obs, terminated, truncated) -> dict[str, float]:
-        m = self.core.observe(np.asarray(obs)[None], None, [reward], np.asarray(next_obs)[None],
-                              [terminated], [truncated])  # fmt: skip
-        return {k: float(v[0]) for k, v in m.items()}
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.core.state_dict()
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.core.load_state_dict(state)
-        self.flat.check_views()
-
-    def policy_state(self) -> dict[str, Any]:
-        return self.core.policy_state(0)
-
-    def load_policy_state(self, state: dict[str, Any]) -> None:
-        self.core.load_policy_state(0, state)
-        self.flat.check_views()
+        super().__init__(observation_size, action_low, action_high, seed, cfg, device)

@@ -45,6 +45,7 @@ __all__ = [
     "BatchedParts",
     "FFFBAgent",
     "FlatRow",
+    "OneSeedAgent",
     "ParamList",
     "column",
     "draw_t",
@@ -994,28 +995,14 @@ class FlatRow:
                 raise RuntimeError("a parameter's data or grad no longer views the flat buffers")
 
 
-class FFFBAgent(Agent):
-    """The FB/FF agent: composed policy pi = w pi_FB(a|s) + (1 - w) pi_FF(a|h^a) (eq. 13, 28);
-    the N = 1 case of :class:`BatchedFFFB` (same code; ``nets`` is the seed's nn.Module copy,
-    whose parameters view the batched buffers, for inspection).
+class OneSeedAgent(Agent):
+    """The one-seed :class:`~fffb.agent.Agent` of a seed-batched learner (``batched_class``):
+    its N = 1 case, the same code. ``core`` is that learner; ``nets`` the seed's nn.Module
+    copy, whose parameters view the batched buffers (for inspection), ``target_value`` V's
+    target likewise. Subclasses name ``batched_class`` (:class:`FFFBAgent`; the baselines'
+    agents, ``baselines.batched.OneSeed``)."""
 
-    Modes: "composed" (training policy), "fb", "ff", and the two other readings of a
-    deterministic composed policy, "composed-held" and "composed-mode" (:data:`COMPOSED`).
-    Deterministic acting uses the location of pi_FB / pi_FF, and for "composed" the location of
-    the component with the larger weight (w >= 0.5 -> FB). Actions are unbounded Student-t
-    draws squashed into the bounds (``config.action_squash``); ln pi is evaluated at the
-    unbounded draw.
-
-    Ablation ``composition="sum"`` (FEL-style): a = a_FB + a_FF with a_FB ~ pi_FB, a_FF ~ pi_FF
-    drawn independently; deterministic: loc_FB + loc_FF. The density of the sum (a convolution of
-    two Student-t) has no closed form, so ln pi is the joint log-density of the two draws actually
-    made, ln pi_FB(a_FB) + ln pi_FF(a_FF): the score-function gradient of the augmented action
-    (a_FB, a_FF), which the environment sees through their sum, so it stays an unbiased policy
-    gradient. w (eq. 28) is still computed, reported and used as the regularizer's weight w^2.
-    """
-
-    modes = MODES
-    sampled_metrics = frozenset(SAMPLED)
+    batched_class: type
 
     def __init__(
         self,
@@ -1023,32 +1010,25 @@ class FFFBAgent(Agent):
         action_low: np.ndarray,
         action_high: np.ndarray,
         seed: int = 0,
-        config: FFFBConfig | None = None,
+        config: Any = None,
         device: torch.device | str = "cpu",
     ) -> None:
-        self.core = core = BatchedFFFB(observation_size, action_low, action_high, [seed], config,
-                                       keep_modules=True, device=device)  # fmt: skip
+        self.core = core = self.batched_class(observation_size, action_low, action_high, [seed],
+                                              config, keep_modules=True, device=device)  # fmt: skip
         self.cfg, self.seed = core.cfg, seed
         self.action_low, self.action_high = core.action_low, core.action_high
         self.action_dtype, self.obs_size, self.act_size = (core.action_dtype, core.obs_size,
                                                            core.act_size)  # fmt: skip
         core._bind_modules(0)
-        self.nets: FFFBNetworks = core.modules[0]
+        self.nets = core.modules[0]
         self.target_value = copy.deepcopy(self.nets.value).requires_grad_(False)
         offset = 0
         for p in self.target_value.parameters():
             p.data = core.flat_target[0, offset : offset + p.numel()].view(p.shape)
             offset += p.numel()
-        self.n_value = core.n_value
         self.flat = FlatRow(core)
-        self.optimizer, self.traces, self.temperature = (core.optimizer, core.traces,
-                                                         core.temperature)  # fmt: skip
-        self.target = core.target
+        self.optimizer, self.traces, self.target = core.optimizer, core.traces, core.target
 
-    #: the mixture ratio w of the last act() (the composed policy's share of pi_FB)
-    last_w = property(lambda self: float(self.core.last_w[0]))
-    hs = property(lambda self: self.core.hs[0])
-    ha = property(lambda self: self.core.ha[0])
     gen = property(lambda self: self.core.gens[0])
 
     def reset(self, seed: int | None = None) -> None:
@@ -1077,3 +1057,46 @@ class FFFBAgent(Agent):
     def load_policy_state(self, state: dict[str, Any]) -> None:
         self.core.load_policy_state(0, state)
         self.flat.check_views()
+
+
+class FFFBAgent(OneSeedAgent):
+    """The FB/FF agent: composed policy pi = w pi_FB(a|s) + (1 - w) pi_FF(a|h^a) (eq. 13, 28);
+    the N = 1 case of :class:`BatchedFFFB` (:class:`OneSeedAgent`).
+
+    Modes: "composed" (training policy), "fb", "ff", and the two other readings of a
+    deterministic composed policy, "composed-held" and "composed-mode" (:data:`COMPOSED`).
+    Deterministic acting uses the location of pi_FB / pi_FF, and for "composed" the location of
+    the component with the larger weight (w >= 0.5 -> FB). Actions are unbounded Student-t
+    draws squashed into the bounds (``config.action_squash``); ln pi is evaluated at the
+    unbounded draw.
+
+    Ablation ``composition="sum"`` (FEL-style): a = a_FB + a_FF with a_FB ~ pi_FB, a_FF ~ pi_FF
+    drawn independently; deterministic: loc_FB + loc_FF. The density of the sum (a convolution of
+    two Student-t) has no closed form, so ln pi is the joint log-density of the two draws actually
+    made, ln pi_FB(a_FB) + ln pi_FF(a_FF): the score-function gradient of the augmented action
+    (a_FB, a_FF), which the environment sees through their sum, so it stays an unbiased policy
+    gradient. w (eq. 28) is still computed, reported and used as the regularizer's weight w^2.
+    """
+
+    modes = MODES
+    sampled_metrics = frozenset(SAMPLED)
+    batched_class = BatchedFFFB
+
+    def __init__(
+        self,
+        observation_size: int,
+        action_low: np.ndarray,
+        action_high: np.ndarray,
+        seed: int = 0,
+        config: FFFBConfig | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        super().__init__(observation_size, action_low, action_high, seed, config, device)
+        self.nets: FFFBNetworks
+        self.n_value = self.core.n_value
+        self.temperature = self.core.temperature
+
+    #: the mixture ratio w of the last act() (the composed policy's share of pi_FB)
+    last_w = property(lambda self: float(self.core.last_w[0]))
+    hs = property(lambda self: self.core.hs[0])
+    ha = property(lambda self: self.core.ha[0])
