@@ -199,7 +199,7 @@ class BatchedActorCritic(BatchedOnline):
         self.rows["t"] = t + (1 if mask is None else mask.to(torch.int64))
         return self._to_env(a)
 
-    def _observe(self, obs, reward, next_obs, terminated):
+    def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
         last_t = self.rows["last_t"]
         s, s1 = self.state_input(obs, last_t), self.state_input(next_obs, last_t + 1)
         both = torch.cat([s, s1], dim=1)  # column 1: the next input, before the update

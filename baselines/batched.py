@@ -21,20 +21,13 @@ td-AmsProp (with a subclass's per-tensor step factors) and the t-soft update of 
 
 from __future__ import annotations
 
-import copy
-import math
-from typing import Any
-
 import numpy as np
 import torch
 from torch import nn
 
-from baselines.common import seed_of
 from fffb import distributions as dist
-from fffb.agent import Agent, action_bounds, squash_action
-from fffb.method import BatchedParts, OneSeedAgent, ParamList, column, flat_views
-from fffb.optim import BatchedTDAmsProp, SegmentLayout, TLaPropAdapter
-from fffb.traces import BatchedTraces, BatchedTSoft
+from fffb.agent import Agent, squash_action
+from fffb.method import BatchedParts, OneSeedAgent, SeedGroup, column, flat_views
 
 __all__ = ["METRICS", "BatchedOnline", "OneSeed"]
 
@@ -43,12 +36,13 @@ METRICS = ("delta", "value", "loss_value", "loss_policy", "log_pi", "H_pi", "sca
            "trace_decay", "divergence")  # fmt: skip
 
 
-class BatchedOnline:
-    """N seeds of one online actor-critic (see the module docstring). ``act(obs[N, obs_size])``
-    -> env actions [N, act_size]; ``observe(obs, action, reward[N], next_obs, terminated[N],
-    truncated[N], live)`` -> metrics, name -> float64 array [N]. A seed whose ``live`` entry is
-    False neither draws nor changes. ``seed_state(i)`` is seed i's state alone, the one-seed
-    agent's (N = 1), and ``load_seed_state(i, state)`` puts one back.
+class BatchedOnline(SeedGroup):
+    """N seeds of one online actor-critic (see the module docstring), a
+    :class:`fffb.method.SeedGroup`. ``act(obs[N, obs_size])`` -> env actions [N, act_size];
+    ``observe(obs, action, reward[N], next_obs, terminated[N], truncated[N], live)`` -> metrics,
+    name -> float64 array [N]. A seed whose ``live`` entry is False neither draws nor changes.
+    ``seed_state(i)`` is seed i's state alone, the one-seed agent's (N = 1), and
+    ``load_seed_state(i, state)`` puts one back.
 
     A subclass sets :attr:`config_types`, :attr:`parts` names and ``key_size`` (the size of the
     input that identifies a step's state, for the trace decay), builds its networks in
@@ -81,61 +75,10 @@ class BatchedOnline:
         if type(config) not in self.config_types:
             valid = ", ".join(c.__name__ for c in self.config_types)
             raise TypeError(f"{name} takes a config of class {valid}; got {type(config).__name__}")
-        self.cfg = cfg = config
-        self.device = dev = torch.device(device)
-        if dev.type != "cpu" and cfg.optimizer == "tlaprop":
-            raise ValueError("optimizer='tlaprop' (the reference) runs on the CPU only")
-        self.fused = fused  # fffb.fused kernels for the traces and td-AmsProp (a speed option)
-        self.action_low, self.action_high, self.action_dtype = action_bounds(
-            action_low, action_high
-        )
-        self.obs_size, self.act_size = int(observation_size), self.action_low.size
-        self.seeds = [int(s) for s in seeds]
-        self.n = n = len(self.seeds)
-        if n < 1:
-            raise ValueError(f"{name} needs at least one seed")
         # as the one-seed baselines: one stream for the initial weights, one for the draws
-        modules, self.gens, self._sample_seqs = [], [], []
-        for seed in self.seeds:
-            init_seq, sample_seq = np.random.SeedSequence(seed).spawn(2)
-            init_gen = torch.Generator().manual_seed(seed_of(init_seq))
-            with torch.random.fork_rng(devices=[]), torch.device("cpu"):
-                modules.append(self._networks(init_gen))
-            self.gens.append(torch.Generator().manual_seed(seed_of(sample_seq)))
-            self._sample_seqs.append(sample_seq)
-        self._template = template = modules[0]
-        named = list(template.named_parameters())
-        self.param_names = [k for k, _ in named]
-        self.param_shapes = [tuple(p.shape) for _, p in named]
-        self.n_value_tensors = len(list(template.value.parameters()))
-        if not self.param_names[0].startswith("value."):
-            raise RuntimeError("the value net must be the first child of the networks")
-        self.layout = SegmentLayout([p.numel() for _, p in named])
-        self.value_layout = SegmentLayout(self.layout.numels[: self.n_value_tensors])
-        self.n_value = self.value_layout.numel
-        self.flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
-                                 for m in modules]).to(dev)  # fmt: skip  # [N, P]
-        self.grad = torch.zeros_like(self.flat)
-        self.flat_target = self.flat[:, : self.n_value].clone()  # t-soft target of V
-        self.modules = modules if keep_modules else None
-        self._bind()
-        if cfg.optimizer == "tlaprop":
-            if n != 1 or not keep_modules:
-                raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
-            self._bind_modules(0)
-            self.optimizer = TLaPropAdapter(
-                ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
-                betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
-            )  # fmt: skip
-        else:
-            self.optimizer = BatchedTDAmsProp(
-                self.flat, self.grad, self.layout, lr=cfg.lr, k_dof=cfg.k_dof, betas=cfg.betas,
-                eps=cfg.eps, amsgrad=cfg.amsgrad, fused=fused,
-            )  # fmt: skip
-        self.target = BatchedTSoft(self.flat[:, : self.n_value], self.flat_target,
-                                   self.value_layout, cfg.target_tau, cfg.target_nu)  # fmt: skip
-        self.traces = BatchedTraces(n, self.layout.numel, cfg.gamma, cfg.lambda_max1,
-                                    cfg.lambda_max2, cfg.kappa, dev)  # fmt: skip
+        self._init_group(observation_size, action_low, action_high, seeds, config, self._networks,
+                         keep_modules=keep_modules, fused=fused, device=device)  # fmt: skip
+        n, dev = self.n, self.device
         #: columns [lo, hi) of the flat buffer whose td-AmsProp step is multiplied by a factor
         self.scaled: list[tuple[int, int, float]] = []
         a = self.act_size
@@ -196,62 +139,25 @@ class BatchedOnline:
         self.target_parts = BatchedParts(self._template, {**self.params, **target}, {},
                                          self.cfg, self.part_names)  # fmt: skip
 
-    def _bind_modules(self, i: int) -> None:
-        """Make seed i's nn.Module copy (kept for N = 1) view row i of the flat buffers."""
-        offset = 0
-        for p, shape in zip(self.modules[i].parameters(), self.param_shapes, strict=True):
-            size = math.prod(shape)
-            p.data = self.flat[i, offset : offset + size].view(shape)
-            p.grad = self.grad[i, offset : offset + size].view(shape)
-            offset += size
+    def _row_tensors(self) -> dict[str, torch.Tensor]:
+        return self.rows
 
-    def _state_tensors(self) -> dict[str, torch.Tensor]:
-        """Every per-seed state tensor (leading dimension N), by name; live references."""
-        out = {"flat": self.flat, "flat_target": self.flat_target, **self.rows}
-        for prefix, obj in (("opt", self.optimizer), ("target", self.target),
-                            ("traces", self.traces)):  # fmt: skip
-            for k in getattr(obj, "STATE", ()):
-                out[f"{prefix}.{k}"] = getattr(obj, k)
-        return out
+    def _select_rows(self, idx: torch.Tensor) -> None:
+        self.rows = {k: v[idx] for k, v in self.rows.items()}
+
+    #: whether act() has drawn the action observe() learns from, per seed
+    has_last = property(lambda self: self.rows["has_last"])
 
     # ------------------------------------------------------------------ episodes and acting
     def reset(self, index=None, seed: int | None = None) -> None:
         """Episode start for seeds ``index`` (all by default): the traces and the subclass's
         episode state restart. An episode ``seed`` reseeds their generators, so this episode's
         draws are reproducible alone."""
-        rows = range(self.n) if index is None else np.atleast_1d(index).tolist()
-        if seed is not None:
-            for i in rows:
-                seq = np.random.SeedSequence(self._sample_seqs[i].entropy, spawn_key=(1, int(seed)))
-                self.gens[i].manual_seed(seed_of(seq))
-        idx = slice(None) if index is None else self._index(rows)
+        idx = self._episode_rows(index, seed)
         self.traces.reset(idx)
         self.rows["has_last"][idx] = False
         self.rows["has_base"][idx] = False
         self._reset_rows(idx)
-
-    def check_mode(self, mode: str) -> None:
-        if mode not in self.modes:
-            raise ValueError(
-                f"{type(self).__name__} does not support mode {mode!r}; valid modes: {self.modes}"
-            )
-
-    def _index(self, rows) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(rows, dtype=np.int64).reshape(-1), device=self.device)
-
-    def _tensor(self, x, dtype, shape) -> torch.Tensor:
-        """An array from the envs (obs, rewards, flags) as a tensor on the learner's device."""
-        return torch.as_tensor(np.asarray(x, dtype=dtype).reshape(shape), device=self.device)
-
-    def _obs(self, obs) -> torch.Tensor:
-        return self._tensor(obs, np.float32, (self.n, 1, self.obs_size))
-
-    def _live(self, live) -> torch.Tensor | None:
-        """None when every seed is live, else the boolean mask [N]."""
-        if live is None:
-            return None
-        live = self._tensor(live, bool, self.n)
-        return None if bool(live.all()) else live
 
     def _draw(self, pi, deterministic: bool, mask) -> torch.Tensor:
         """The unbounded actions [N, 1, act]: pi's location (deterministic) or loc + scale y,
@@ -280,26 +186,9 @@ class BatchedOnline:
                              self.cfg.action_squash, self.action_dtype)  # fmt: skip
 
     # ------------------------------------------------------------------ learning
-    def observe(self, obs, action, reward, next_obs, terminated, truncated, live=None):
-        """One online update of every live seed; metrics name -> float64 array [N] (rows of
-        seeds that wait are computed but their state is left unchanged)."""
-        mask = self._live(live)
-        need = self.rows["has_last"] if mask is None else self.rows["has_last"][mask]
-        if not bool(need.all()):
-            raise RuntimeError("observe() needs the act() of the same step first")
-        saved = None
-        if mask is not None:  # keep the waiting seeds' rows, put them back after the update
-            dead = (~mask).nonzero().flatten()
-            saved = {k: v[dead].clone() for k, v in self._state_tensors().items()}
-        try:
-            return self._observe(obs, reward, next_obs, terminated)
-        finally:
-            if saved is not None:
-                tensors = self._state_tensors()
-                for k, v in saved.items():
-                    tensors[k][dead] = v
-
-    def _observe(self, obs, reward, next_obs, terminated) -> dict[str, np.ndarray]:
+    def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
+        """The update of every seed (``SeedGroup.observe`` puts the waiting ones back after):
+        a subclass's V and pi at the current input and the next, then :meth:`_learn`."""
         raise NotImplementedError
 
     def _learn(self, key, values, v_next, pis, reward, terminated, next_key):
@@ -381,125 +270,6 @@ class BatchedOnline:
         for view, part in zip(views, parts, strict=True):
             view.zero_() if part is None else view.copy_(part)
         return self._scratch if scratch else self.grad
-
-    # ------------------------------------------------------------------ state
-    def is_finite(self, rows=None) -> np.ndarray:
-        """Per seed (of ``rows``, default all): False when any floating state tensor of that seed
-        holds NaN or Inf."""
-        idx = self._index(range(self.n) if rows is None else rows)
-        ok = torch.ones(len(idx), dtype=torch.bool, device=self.device)
-        for v in self._state_tensors().values():
-            if v.is_floating_point():
-                ok &= torch.isfinite(v[idx]).reshape(len(idx), -1).all(1)
-        return ok.cpu().numpy()
-
-    def subset(self, index):
-        """A new group of seeds ``index`` (copies of their state; the generators are shared, so
-        :meth:`assign` of the subset back is all it takes to merge)."""
-        other = copy.copy(self)
-        for name in ("optimizer", "target", "traces"):
-            setattr(other, name, copy.copy(getattr(self, name)))
-        other.rows = dict(self.rows)
-        other.select(index)
-        return other
-
-    def assign(self, index, other, rows=None) -> None:
-        """Write ``other``'s seeds (all, or its ``rows``) into this group's rows ``index``."""
-        index = [int(i) for i in np.atleast_1d(index)]
-        rows = list(range(other.n)) if rows is None else [int(r) for r in np.atleast_1d(rows)]
-        idx, src_idx = self._index(index), other._index(rows)
-        src = other._state_tensors()
-        for k, v in self._state_tensors().items():
-            v[idx] = src[k][src_idx]
-        for i, r in zip(index, rows, strict=True):
-            if self.gens[i] is not other.gens[r]:
-                self.gens[i].set_state(other.gens[r].get_state())
-
-    def select(self, index) -> None:
-        """Keep only seeds ``index`` (in that order): the others leave the group."""
-        index = [int(i) for i in np.atleast_1d(index)]
-        idx = self._index(index)
-        self.seeds = [self.seeds[i] for i in index]
-        self.gens = [self.gens[i] for i in index]
-        self._sample_seqs = [self._sample_seqs[i] for i in index]
-        if self.modules is not None:
-            self.modules = [self.modules[i] for i in index]
-        self.n = len(index)
-        self.flat = self.flat[idx].contiguous()
-        self.grad = torch.zeros_like(self.flat)
-        self.flat_target = self.flat_target[idx].contiguous()
-        self.rows = {k: v[idx] for k, v in self.rows.items()}
-        for obj in (self.optimizer, self.target, self.traces):
-            for k in obj.STATE:
-                setattr(obj, k, getattr(obj, k)[idx].contiguous())
-        self.optimizer.param, self.optimizer.grad = self.flat, self.grad
-        self.target.source, self.target.target = self.flat[:, : self.n_value], self.flat_target
-        self._bind()
-
-    def state_dict(self) -> dict[str, Any]:
-        """Every state tensor, on the CPU (a checkpoint loads anywhere)."""
-        tensors = {k: v.detach().cpu().clone() for k, v in self._state_tensors().items()}
-        tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
-        state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
-        if isinstance(self.optimizer, TLaPropAdapter):
-            state["optimizer"] = copy.deepcopy(self.optimizer.state_dict())
-        return state
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._check_format(state)
-        if int(state["n"]) != self.n:
-            raise ValueError(f"state of {state['n']} seeds for a group of {self.n}")
-        for i in range(self.n):
-            self._load_row(i, state, i)
-        if "optimizer" in state:
-            self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
-
-    def seed_state(self, i: int) -> dict[str, Any]:
-        """Seed i's state alone (the one-seed agent's, N = 1), on the CPU."""
-        tensors = {k: v[i : i + 1].detach().cpu().clone() for k, v in self._state_tensors().items()}
-        tensors["generator"] = self.gens[i].get_state()[None]
-        return {"config": self.cfg.to_dict(), "n": 1, "tensors": tensors}
-
-    def load_seed_state(self, i: int, state: dict[str, Any]) -> None:
-        """Put a one-seed state (:meth:`seed_state`, or the one-seed agent's) into row i."""
-        self._check_format(state)
-        if int(state["n"]) != 1:
-            raise ValueError("load_seed_state takes a one-seed state")
-        self._load_row(i, state, 0)
-
-    def _check_format(self, state: dict[str, Any]) -> None:
-        name = type(self).__name__
-        if not isinstance(state, dict) or "tensors" not in state or "n" not in state:
-            keys = sorted(state) if isinstance(state, dict) else type(state).__name__
-            raise ValueError(
-                f"not a {name} state (keys {keys}): a one-seed reference's state_dict, or a "
-                "checkpoint of the one-seed agent from before it was the seed-batched one's "
-                "N = 1 case, has another layout"
-            )
-        missing = sorted(set(self._state_tensors()) - set(state["tensors"]))
-        if missing:
-            raise ValueError(f"not a {name} state of this configuration: it lacks {missing}")
-
-    def _load_row(self, i: int, state: dict[str, Any], j: int) -> None:
-        tensors = state["tensors"]
-        for k, v in self._state_tensors().items():
-            v[i] = tensors[k][j].detach()
-        self.gens[i].set_state(tensors["generator"][j].clone())
-
-    def policy_state(self, i: int) -> dict[str, Any]:
-        """Seed i's acting state: its parameters (the policy acts; V's are kept too, a few kB)."""
-        return {"flat": self.flat[i].detach().cpu().clone()}
-
-    def load_policy_state(self, i: int, state: dict[str, Any]) -> None:
-        """Put a :meth:`policy_state` into row i (values copied: every view stays valid)."""
-        if set(state) != {"flat"}:
-            raise ValueError(f"policy state has {sorted(state)}, this agent needs ['flat']")
-        if tuple(state["flat"].shape) != tuple(self.flat[i].shape):
-            raise ValueError(
-                f"policy state 'flat' has shape {tuple(state['flat'].shape)}, this agent's is "
-                f"{tuple(self.flat[i].shape)}: another configuration or task"
-            )
-        self.flat[i].copy_(state["flat"])
 
 
 class OneSeed(OneSeedAgent):

@@ -285,7 +285,7 @@ class BatchedLSTM(BatchedOnline):
             self._set(name, value, mask)
         return self._to_env(a)
 
-    def _observe(self, obs, reward, next_obs, terminated):
+    def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
         cfg, rows, n, k = self.cfg, self.rows, self.n, self.cfg.window
         s, s1 = self._obs(obs), self._obs(next_obs)
         x1 = self._input(s1, rows["last_a"])  # what act will feed at t+1

@@ -47,6 +47,7 @@ __all__ = [
     "FlatRow",
     "OneSeedAgent",
     "ParamList",
+    "SeedGroup",
     "column",
     "draw_t",
     "flat_views",
@@ -186,7 +187,323 @@ def flat_views(buffer: torch.Tensor, names, shapes) -> dict[str, torch.Tensor]:
     return out
 
 
-class BatchedFFFB:
+class SeedGroup:
+    """What every seed-batched learner shares (:class:`BatchedFFFB`; the baselines'
+    ``baselines.batched.BatchedOnline``): N independent seeds of one online learner whose
+    parameters are the rows of a flat [N, P] buffer (each seed's networks built from its own
+    generator, V's parameters first, as the t-soft target's source), with td-AmsProp, the
+    adaptive traces and V's t-soft target on those rows, and every other per-seed tensor with a
+    leading dimension N. Here: construction (:meth:`_init_group`), episode starts' reseeding,
+    waiting seeds in ``observe``, and the group's state: state dicts whole and per seed,
+    ``subset`` / ``assign`` / ``select``, policy states, finiteness.
+
+    A subclass sets ``modes``, ``part_names`` (the networks' parts, :class:`BatchedParts`) and
+    implements ``_bind`` (the views and the batched parts), ``_row_tensors`` (its own per-seed
+    state tensors, by name; live references), ``_select_rows`` (keep rows ``idx`` of them),
+    ``_observe`` and ``act``; ``_part_buffers`` / ``_policy_tensors`` / ``learners`` where it
+    has more (:class:`BatchedFFFB`'s reservoirs and temperature).
+    """
+
+    modes: tuple[str, ...] = ("composed",)
+    #: (state-dict prefix, attribute) of the objects whose ``STATE`` tensors are per-seed state
+    learners: tuple[tuple[str, str], ...] = (("opt", "optimizer"), ("target", "target"),
+                                             ("traces", "traces"))  # fmt: skip
+
+    def _init_group(self, observation_size: int, action_low: np.ndarray, action_high: np.ndarray,
+                    seeds: list[int], cfg, networks, *, keep_modules: bool, fused: bool,
+                    device: torch.device | str) -> None:  # fmt: skip
+        """Build the group: ``networks(init_gen)`` is one seed's networks (an nn.Module whose
+        first child is ``value``), built on the CPU from that seed's initialisation generator
+        (the global RNG untouched), so a seed starts alike in any group and on any device."""
+        self.cfg = cfg
+        # where the learner's tensors live (``device``); the initial values, every seed's
+        # generator and its draws stay on the CPU, so a seed starts and samples alike anywhere
+        self.device = dev = torch.device(device)
+        if dev.type != "cpu" and cfg.optimizer == "tlaprop":
+            raise ValueError("optimizer='tlaprop' (the reference) runs on the CPU only")
+        self.fused = fused  # fffb.fused kernels for the big element-wise passes (a speed option)
+        self.action_low, self.action_high, self.action_dtype = action_bounds(
+            action_low, action_high
+        )
+        self.obs_size, self.act_size = int(observation_size), self.action_low.size
+        self.seeds = [int(s) for s in seeds]
+        self.n = n = len(self.seeds)
+        if n < 1:
+            raise ValueError(f"{type(self).__name__} needs at least one seed")
+        modules, self.gens, self._sample_seqs = [], [], []
+        for seed in self.seeds:
+            init_gen, gen, sample_seq = _seed_generators(seed)
+            with torch.random.fork_rng(devices=[]), torch.device("cpu"):
+                modules.append(networks(init_gen))
+            self.gens.append(gen)
+            self._sample_seqs.append(sample_seq)
+        self._template = template = modules[0]
+        named = list(template.named_parameters())
+        self.param_names = [k for k, _ in named]
+        self.param_shapes = [tuple(p.shape) for _, p in named]
+        self.n_value_tensors = len(list(template.value.parameters()))
+        if not self.param_names[0].startswith("value."):
+            raise RuntimeError("the value net must be the first child of the networks")
+        self.layout = SegmentLayout([p.numel() for _, p in named])
+        self.value_layout = SegmentLayout(self.layout.numels[: self.n_value_tensors])
+        self.n_value = self.value_layout.numel
+        self.flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
+                                 for m in modules]).to(dev)  # fmt: skip  # [N, P]
+        self.grad = torch.zeros_like(self.flat)
+        self.flat_target = self.flat[:, : self.n_value].clone()  # t-soft target of V
+        self._init_buffers(modules)
+        self.modules = modules if keep_modules else None
+        self._bind()
+        if cfg.optimizer == "tlaprop":
+            if n != 1 or not keep_modules:
+                raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
+            self._bind_modules(0)
+            self.optimizer = TLaPropAdapter(
+                ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
+                betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
+            )  # fmt: skip
+        else:
+            self.optimizer = BatchedTDAmsProp(
+                self.flat, self.grad, self.layout, lr=cfg.lr, k_dof=cfg.k_dof, betas=cfg.betas,
+                eps=cfg.eps, amsgrad=cfg.amsgrad, fused=fused,
+            )  # fmt: skip
+        self.target = BatchedTSoft(self.flat[:, : self.n_value], self.flat_target,
+                                   self.value_layout, cfg.target_tau, cfg.target_nu)  # fmt: skip
+        self.traces = BatchedTraces(n, self.layout.numel, cfg.gamma, cfg.lambda_max1,
+                                    cfg.lambda_max2, cfg.kappa, dev)  # fmt: skip
+
+    # ------------------------------------------------------------------ subclass parts
+    def _init_buffers(self, modules: list[nn.Module]) -> None:
+        """The networks' per-seed buffers (before the first :meth:`_bind`); none here."""
+
+    def _bind(self) -> None:
+        raise NotImplementedError
+
+    def _row_tensors(self) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def _select_rows(self, idx: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def _policy_tensors(self, i: int) -> dict[str, torch.Tensor]:
+        """Seed i's acting state, by name (live references): its parameters (V's are kept too,
+        a few kB)."""
+        return {"flat": self.flat[i]}
+
+    def _optional_state(self, name: str) -> bool:
+        """Whether a state may lack tensor ``name`` (then loaded as 0); none here."""
+        return False
+
+    # ------------------------------------------------------------------ buffers and views
+    def _bind_modules(self, i: int) -> None:
+        """Make seed i's nn.Module copy (kept for N = 1) view row i of the flat buffers."""
+        offset = 0
+        for p, shape in zip(self.modules[i].parameters(), self.param_shapes, strict=True):
+            size = math.prod(shape)
+            p.data = self.flat[i, offset : offset + size].view(shape)
+            p.grad = self.grad[i, offset : offset + size].view(shape)
+            offset += size
+
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        """Every per-seed state tensor (leading dimension N), by name; live references."""
+        out = {"flat": self.flat, "flat_target": self.flat_target, **self._row_tensors()}
+        for prefix, name in self.learners:
+            obj = getattr(self, name)
+            for k in getattr(obj, "STATE", ()):
+                out[f"{prefix}.{k}"] = getattr(obj, k)
+        return out
+
+    # ------------------------------------------------------------------ inputs
+    def check_mode(self, mode: str) -> None:
+        if mode not in self.modes:
+            raise ValueError(
+                f"{type(self).__name__} does not support mode {mode!r}; valid modes: {self.modes}"
+            )
+
+    def _index(self, rows) -> torch.Tensor:
+        """Row indices as an int64 tensor on the learner's device."""
+        return torch.as_tensor(np.asarray(rows, dtype=np.int64).reshape(-1), device=self.device)
+
+    def _tensor(self, x, dtype, shape) -> torch.Tensor:
+        """An array from the envs (obs, rewards, flags) as a tensor on the learner's device."""
+        return torch.as_tensor(np.asarray(x, dtype=dtype).reshape(shape), device=self.device)
+
+    def _obs(self, obs) -> torch.Tensor:
+        return self._tensor(obs, np.float32, (self.n, 1, self.obs_size))
+
+    def _live(self, live) -> torch.Tensor | None:
+        """None when every seed is live, else the boolean mask [N]."""
+        if live is None:
+            return None
+        live = self._tensor(live, bool, self.n)
+        return None if bool(live.all()) else live
+
+    def _episode_rows(self, index, seed: int | None):
+        """The rows an episode starts for (``index``, all by default), as an index of the
+        per-seed tensors; an episode ``seed`` reseeds their generators, so this episode's draws
+        are reproducible alone."""
+        rows = range(self.n) if index is None else np.atleast_1d(index).tolist()
+        if seed is not None:
+            for i in rows:
+                seq = np.random.SeedSequence(self._sample_seqs[i].entropy, spawn_key=(1, int(seed)))
+                self.gens[i].manual_seed(int(seq.generate_state(1, np.uint64)[0]))
+        return slice(None) if index is None else self._index(rows)
+
+    # ------------------------------------------------------------------ learning
+    def observe(self, obs, action, reward, next_obs, terminated, truncated, live=None):
+        """One online update of every live seed; metrics name -> float64 array [N] (rows of
+        seeds that wait are computed but their state is left unchanged)."""
+        mask = self._live(live)
+        need = self.has_last if mask is None else self.has_last[mask]
+        if not bool(need.all()):
+            raise RuntimeError("observe() needs the act() of the same step first")
+        saved = None
+        if mask is not None:  # keep the waiting seeds' rows, put them back after the update
+            dead = (~mask).nonzero().flatten()
+            saved = {k: v[dead].clone() for k, v in self._state_tensors().items()}
+        try:
+            return self._observe(obs, reward, next_obs, terminated, truncated, mask)
+        finally:
+            if saved is not None:
+                tensors = self._state_tensors()
+                for k, v in saved.items():
+                    tensors[k][dead] = v
+
+    def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ state
+    def is_finite(self, rows=None) -> np.ndarray:
+        """Per seed (of ``rows``, default all): False when any floating state tensor of that seed
+        holds NaN or Inf."""
+        idx = self._index(range(self.n) if rows is None else rows)
+        ok = torch.ones(len(idx), dtype=torch.bool, device=self.device)
+        for v in self._state_tensors().values():
+            if v.is_floating_point():
+                ok &= torch.isfinite(v[idx]).reshape(len(idx), -1).all(1)
+        return ok.cpu().numpy()
+
+    def subset(self, index):
+        """A new group of seeds ``index`` (copies of their state; the generators are shared, so
+        :meth:`assign` of the subset back is all it takes to merge)."""
+        other = copy.copy(self)
+        for _, name in self.learners:
+            setattr(other, name, copy.copy(getattr(self, name)))
+        other.select(index)
+        return other
+
+    def assign(self, index, other, rows=None) -> None:
+        """Write ``other``'s seeds (all, or its ``rows``) into this group's rows ``index``."""
+        index = [int(i) for i in np.atleast_1d(index)]
+        rows = list(range(other.n)) if rows is None else [int(r) for r in np.atleast_1d(rows)]
+        idx, src_idx = self._index(index), other._index(rows)
+        src = other._state_tensors()
+        for k, v in self._state_tensors().items():
+            v[idx] = src[k][src_idx]
+        for i, r in zip(index, rows, strict=True):
+            if self.gens[i] is not other.gens[r]:
+                self.gens[i].set_state(other.gens[r].get_state())
+
+    def select(self, index) -> None:
+        """Keep only seeds ``index`` (in that order): the others leave the group."""
+        index = [int(i) for i in np.atleast_1d(index)]
+        idx = self._index(index)
+        self.seeds = [self.seeds[i] for i in index]
+        self.gens = [self.gens[i] for i in index]
+        self._sample_seqs = [self._sample_seqs[i] for i in index]
+        if self.modules is not None:
+            self.modules = [self.modules[i] for i in index]
+        self.n = len(index)
+        self.flat = self.flat[idx].contiguous()
+        self.grad = torch.zeros_like(self.flat)
+        self.flat_target = self.flat_target[idx].contiguous()
+        self._select_rows(idx)
+        for _, name in self.learners:
+            obj = getattr(self, name)
+            for k in obj.STATE:
+                setattr(obj, k, getattr(obj, k)[idx].contiguous())
+        self.optimizer.param, self.optimizer.grad = self.flat, self.grad
+        self.target.source, self.target.target = self.flat[:, : self.n_value], self.flat_target
+        self._bind()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Every state tensor, on the CPU whatever the learner's device (so a checkpoint loads
+        anywhere)."""
+        tensors = {k: v.detach().cpu().clone() for k, v in self._state_tensors().items()}
+        tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
+        state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
+        if isinstance(self.optimizer, TLaPropAdapter):
+            state["optimizer"] = copy.deepcopy(self.optimizer.state_dict())
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._check_format(state)
+        if int(state["n"]) != self.n:
+            raise ValueError(f"state of {state['n']} seeds for a group of {self.n}")
+        for i in range(self.n):
+            self._load_row(i, state, i)
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+
+    def seed_state(self, i: int) -> dict[str, Any]:
+        """Seed i's state alone (the one-seed agent's, N = 1), on the CPU."""
+        tensors = {k: v[i : i + 1].detach().cpu().clone() for k, v in self._state_tensors().items()}
+        tensors["generator"] = self.gens[i].get_state()[None]
+        return {"config": self.cfg.to_dict(), "n": 1, "tensors": tensors}
+
+    def load_seed_state(self, i: int, state: dict[str, Any]) -> None:
+        """Put a one-seed state (:meth:`seed_state`, or the one-seed agent's) into row i."""
+        self._check_format(state)
+        if int(state["n"]) != 1:
+            raise ValueError("load_seed_state takes a one-seed state")
+        self._load_row(i, state, 0)
+
+    def _check_format(self, state: dict[str, Any]) -> None:
+        name = type(self).__name__
+        if not isinstance(state, dict) or "tensors" not in state or "n" not in state:
+            keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(
+                f"not a {name} state (keys {keys}): a one-seed reference's state_dict, or a "
+                "checkpoint of the one-seed agent from before it was the seed-batched one's "
+                "N = 1 case, has another layout"
+            )
+        missing = sorted(k for k in set(self._state_tensors()) - set(state["tensors"])
+                         if not self._optional_state(k))  # fmt: skip
+        if missing:
+            raise ValueError(f"not a {name} state of this configuration: it lacks {missing}")
+
+    def _load_row(self, i: int, state: dict[str, Any], j: int) -> None:
+        tensors = state["tensors"]
+        for k, v in self._state_tensors().items():
+            if k not in tensors and self._optional_state(k):
+                v[i] = 0
+                continue
+            # detached: a state saved with requires_grad (older checkpoints may hold the traces'
+            # divergence so) would make the row assignment a graph node and every later step's
+            # update of that tensor a link of an endless chain
+            v[i] = tensors[k][j].detach()
+        self.gens[i].set_state(tensors["generator"][j].clone())
+
+    def policy_state(self, i: int) -> dict[str, Any]:
+        """Seed i's acting state (the one-seed agent's ``policy_state``), on the CPU: no
+        optimizer, trace or target state."""
+        return {k: v.detach().cpu().clone() for k, v in self._policy_tensors(i).items()}
+
+    def load_policy_state(self, i: int, state: dict[str, Any]) -> None:
+        """Put a :meth:`policy_state` into row i (values copied: every view stays valid)."""
+        want = self._policy_tensors(i)
+        if set(state) != set(want):
+            raise ValueError(f"policy state has {sorted(state)}, this agent needs {sorted(want)}")
+        for k, v in want.items():
+            if tuple(state[k].shape) != tuple(v.shape):
+                raise ValueError(
+                    f"policy state {k!r} has shape {tuple(state[k].shape)}, this agent's is "
+                    f"{tuple(v.shape)}: another configuration or task"
+                )
+            v.copy_(state[k])
+
+
+class BatchedFFFB(SeedGroup):
     """N independent seeds of the FB/FF method, stepped together (see the module docstring).
 
     ``act(obs[N, obs_size])`` -> env actions [N, act_size]; ``observe(obs, action, reward[N],
@@ -201,6 +518,7 @@ class BatchedFFFB:
 
     modes = MODES
     sampled_metrics = frozenset(SAMPLED)
+    learners = (*SeedGroup.learners, ("temperature", "temperature"))
 
     @property
     def agent_class(self) -> type[FFFBAgent]:
@@ -220,17 +538,13 @@ class BatchedFFFB:
         compiled: bool = False,
         device: torch.device | str = "cpu",
     ) -> None:
-        self.cfg = cfg = config if config is not None else FFFBConfig()
-        # where the learner's tensors live (``device``); the initial values, every seed's
-        # generator and its draws stay on the CPU, so a seed starts and samples alike anywhere
-        self.device = dev = torch.device(device)
+        cfg = config if config is not None else FFFBConfig()
+        dev = torch.device(device)
         if compiled and dev.type != "cpu":
             raise ValueError(
                 f"compiled=True (fffb.compiled, inductor's C++ backend) runs on the CPU; for "
                 f"device {str(dev)!r} use the eager or fused kernels"
             )
-        if dev.type != "cpu" and cfg.optimizer == "tlaprop":
-            raise ValueError("optimizer='tlaprop' (the reference) runs on the CPU only")
         if compiled and (cfg.optimizer != "fast" or math.isinf(cfg.k_dof)):
             raise ValueError(
                 "compiled=True (fffb.compiled) computes td-AmsProp with t-momentum: it needs "
@@ -239,63 +553,12 @@ class BatchedFFFB:
         # fffb.compiled: the update as one compiled program (a speed option; implies the fused
         # kernels on the steps it leaves to the code below)
         self.compiled = compiled
-        fused = fused or compiled
-        self.fused = fused  # fffb.fused kernels for the big element-wise passes (a speed option)
-        self.action_low, self.action_high, self.action_dtype = action_bounds(
-            action_low, action_high
-        )
-        self.obs_size, self.act_size = int(observation_size), self.action_low.size
-        self.seeds = [int(s) for s in seeds]
-        self.n = n = len(self.seeds)
-        if n < 1:
-            raise ValueError("BatchedFFFB needs at least one seed")
-        # every seed's initial values come from its own generator, exactly as a single-seed run
-        modules, self.gens, self._sample_seqs = [], [], []
-        for seed in self.seeds:
-            init_gen, gen, sample_seq = _seed_generators(seed)
-            # default inits must not touch the global RNG; built on the CPU whatever the device
-            with torch.random.fork_rng(devices=[]), torch.device("cpu"):
-                modules.append(FFFBNetworks(self.obs_size, self.act_size, cfg, init_gen))
-            self.gens.append(gen)
-            self._sample_seqs.append(sample_seq)
-        template = modules[0]
-        named = list(template.named_parameters())
-        self.param_names = [k for k, _ in named]
-        self.param_shapes = [tuple(p.shape) for _, p in named]
-        value_names = [k for k, _ in template.value.named_parameters()]
-        self.n_value_tensors = len(value_names)
-        self.layout = SegmentLayout([p.numel() for _, p in named])
-        self.value_layout = SegmentLayout(self.layout.numels[: self.n_value_tensors])
-        self.n_value = self.value_layout.numel
-        self.flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
-                                 for m in modules]).to(dev)  # fmt: skip  # [N, P]
-        self.grad = torch.zeros_like(self.flat)
-        self.flat_target = self.flat[:, : self.n_value].clone()  # t-soft target of V
-        self._buffer_strides = {k: b.stride() for k, b in template.named_buffers()}
-        self.esn_buffers = {
-            k: self._restride(k, torch.stack([dict(m.named_buffers())[k] for m in modules]).to(dev))
-            for k in self._buffer_strides if k.startswith("esn_")
-        }  # fmt: skip
-        self.modules = modules if keep_modules else None
-        self._template = template
-        self._bind()
-        if cfg.optimizer == "tlaprop":
-            if n != 1 or not keep_modules:
-                raise ValueError("optimizer='tlaprop' (the reference) runs one seed at a time")
-            self._bind_modules(0)
-            self.optimizer = TLaPropAdapter(
-                ParamList(list(modules[0].parameters())), lr=cfg.lr, k_dof=cfg.k_dof,
-                betas=cfg.betas, eps=cfg.eps, amsgrad=cfg.amsgrad,
-            )  # fmt: skip
-        else:
-            self.optimizer = BatchedTDAmsProp(
-                self.flat, self.grad, self.layout, lr=cfg.lr, k_dof=cfg.k_dof, betas=cfg.betas,
-                eps=cfg.eps, amsgrad=cfg.amsgrad, fused=fused,
-            )  # fmt: skip
-        self.target = BatchedTSoft(self.flat[:, : self.n_value], self.flat_target,
-                                   self.value_layout, cfg.target_tau, cfg.target_nu)  # fmt: skip
-        self.traces = BatchedTraces(n, self.layout.numel, cfg.gamma, cfg.lambda_max1,
-                                    cfg.lambda_max2, cfg.kappa, dev)  # fmt: skip
+        self._init_group(
+            observation_size, action_low, action_high, seeds, cfg,
+            lambda gen: FFFBNetworks(self.obs_size, self.act_size, cfg, gen),
+            keep_modules=keep_modules, fused=fused or compiled, device=dev,
+        )  # fmt: skip
+        n = self.n
         self.temperature = BatchedTemperature(
             n, cfg.tau_mode, cfg.tau, cfg.tau_scale, cfg.tau_rms_decay, cfg.tau_min, dev
         )
@@ -354,47 +617,60 @@ class BatchedFFFB:
         stacked = stacked.contiguous()
         return stacked.as_strided(stacked.shape, (stacked.stride(0), *self._buffer_strides[name]))
 
+    def _init_buffers(self, modules: list[nn.Module]) -> None:
+        """Every seed's ESN reservoirs, stacked [N, ...] (with single-seed strides,
+        :meth:`_restride`)."""
+        self._buffer_strides = {k: b.stride() for k, b in modules[0].named_buffers()}
+        self.esn_buffers = {
+            k: self._restride(k, torch.stack([dict(m.named_buffers())[k] for m in modules])
+                              .to(self.device))
+            for k in self._buffer_strides if k.startswith("esn_")
+        }  # fmt: skip
+
     def _bind_modules(self, i: int) -> None:
-        """Make seed i's nn.Module copy (kept for N = 1) view row i of the flat buffers."""
-        module = self.modules[i]
-        flat_row, grad_row = self.flat[i], self.grad[i]
-        offset = 0
-        for p, shape in zip(module.parameters(), self.param_shapes, strict=True):
-            n = math.prod(shape)
-            p.data = flat_row[offset : offset + n].view(shape)
-            p.grad = grad_row[offset : offset + n].view(shape)
-            offset += n
+        """Make seed i's nn.Module copy (kept for N = 1) view row i of the flat buffers and of
+        the reservoirs."""
+        super()._bind_modules(i)
         for name, buf in self.esn_buffers.items():
             owner, attr = name.split(".")
-            getattr(module, owner)._buffers[attr] = buf[i]
+            getattr(self.modules[i], owner)._buffers[attr] = buf[i]
 
-    def _state_tensors(self) -> dict[str, torch.Tensor]:
-        """Every per-seed state tensor (leading dimension N), by name; live references."""
-        out = {"flat": self.flat, "flat_target": self.flat_target, "hs": self.hs, "ha": self.ha,
-               "has_last": self.has_last, "has_base": self.has_base,
+    def _row_tensors(self) -> dict[str, torch.Tensor]:
+        """The per-seed state tensors besides the parameters, V's target and the learners'."""
+        out = {"hs": self.hs, "ha": self.ha, "has_last": self.has_last, "has_base": self.has_base,
                "episodes_done": self.episodes_done, "steps_done": self.steps_done}  # fmt: skip
         out.update({f"diag.{k}": v for k, v in self.diag.items()})
         out.update({f"esn.{k}": v for k, v in self.esn_buffers.items()})
         out.update({f"last.{k}": v for k, v in self.last.items()})
         out.update({f"base.{k}": v for k, v in self.base.items()})
-        objs = (("opt", self.optimizer), ("target", self.target), ("traces", self.traces),
-                ("temperature", self.temperature))  # fmt: skip
-        for prefix, obj in objs:
-            for k in getattr(obj, "STATE", ()):
-                out[f"{prefix}.{k}"] = getattr(obj, k)
         return out
+
+    def _optional_state(self, name: str) -> bool:
+        """The diagnostics' counters: a state saved before they existed loads them as 0."""
+        return name == "steps_done" or name.startswith("diag.")
+
+    def _policy_tensors(self, i: int) -> dict[str, torch.Tensor]:
+        """Seed i's acting state (``FFFBAgent.policy_state``): all its parameters (the heads
+        act, and w needs both) and its ESN reservoirs."""
+        return {"flat": self.flat[i], **{f"esn.{k}": v[i] for k, v in self.esn_buffers.items()}}
+
+    def _select_rows(self, idx: torch.Tensor) -> None:
+        self.esn_buffers = {k: self._restride(k, v[idx]) for k, v in self.esn_buffers.items()}
+        self.hs, self.ha = self.hs[idx], self.ha[idx]
+        self.last = {k: v[idx] for k, v in self.last.items()}
+        self.base = {k: v[idx] for k, v in self.base.items()}
+        self.has_last, self.has_base = self.has_last[idx], self.has_base[idx]
+        self.episodes_done = self.episodes_done[idx]
+        self.steps_done = self.steps_done[idx]
+        self.held = self.held[idx]
+        self.diag = {k: v[idx] for k, v in self.diag.items()}
 
     # ------------------------------------------------------------------ episode and acting
     def reset(self, index=None, seed: int | None = None) -> None:
         """Episode start for seeds ``index`` (all by default): clear h^s, h^a and the traces.
         An episode ``seed`` reseeds their generators, so this episode's draws are reproducible
         alone."""
-        rows = range(self.n) if index is None else np.atleast_1d(index).tolist()
-        if seed is not None:
-            for i in rows:
-                seq = np.random.SeedSequence(self._sample_seqs[i].entropy, spawn_key=(1, int(seed)))
-                self.gens[i].manual_seed(int(seq.generate_state(1, np.uint64)[0]))
-        idx = slice(None) if index is None else self._index(rows)
+        idx = self._episode_rows(index, seed)
         self.hs[idx] = 0.0
         self.ha[idx] = 0.0
         self.traces.reset(idx)
@@ -403,30 +679,6 @@ class BatchedFFFB:
         self.held[idx] = -1
         self.has_last[idx] = False
         self.has_base[idx] = False
-
-    def check_mode(self, mode: str) -> None:
-        if mode not in self.modes:
-            raise ValueError(
-                f"{type(self).__name__} does not support mode {mode!r}; valid modes: {self.modes}"
-            )
-
-    def _index(self, rows) -> torch.Tensor:
-        """Row indices as an int64 tensor on the learner's device."""
-        return torch.as_tensor(np.asarray(rows, dtype=np.int64).reshape(-1), device=self.device)
-
-    def _tensor(self, x, dtype, shape) -> torch.Tensor:
-        """An array from the envs (obs, rewards, flags) as a tensor on the learner's device."""
-        return torch.as_tensor(np.asarray(x, dtype=dtype).reshape(shape), device=self.device)
-
-    def _obs(self, obs) -> torch.Tensor:
-        return self._tensor(obs, np.float32, (self.n, 1, self.obs_size))
-
-    def _live(self, live) -> torch.Tensor | None:
-        """None when every seed is live, else the boolean mask [N]."""
-        if live is None:
-            return None
-        live = self._tensor(live, bool, self.n)
-        return None if bool(live.all()) else live
 
     @torch.no_grad()
     def act(self, obs, mode: str = "composed", deterministic: bool = False, live=None):
@@ -523,25 +775,6 @@ class BatchedFFFB:
                              self.cfg.action_squash, self.action_dtype)  # fmt: skip
 
     # ------------------------------------------------------------------ learning
-    def observe(self, obs, action, reward, next_obs, terminated, truncated, live=None):
-        """One online update of every live seed; metrics name -> float64 array [N] (rows of
-        seeds that wait are computed but their state is left unchanged)."""
-        mask = self._live(live)
-        need = self.has_last if mask is None else self.has_last[mask]
-        if not bool(need.all()):
-            raise RuntimeError("observe() needs the act() of the same step first")
-        saved = None
-        if mask is not None:  # keep the waiting seeds' rows, put them back after the update
-            dead = (~mask).nonzero().flatten()
-            saved = {k: v[dead].clone() for k, v in self._state_tensors().items()}
-        try:
-            return self._observe(obs, reward, next_obs, terminated, truncated, mask)
-        finally:
-            if saved is not None:
-                tensors = self._state_tensors()
-                for k, v in saved.items():
-                    tensors[k][dead] = v
-
     def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
         cfg, parts, last, n = self.cfg, self.parts, self.last, self.n
         rows = range(n) if mask is None else mask.nonzero().flatten().tolist()
@@ -785,129 +1018,6 @@ class BatchedFFFB:
             )
             self._gbuf_key = key
         return self._gbuf, self._gbuf_views, self._grad_views
-
-    # ------------------------------------------------------------------ state
-    def is_finite(self, rows=None) -> np.ndarray:
-        """Per seed (of ``rows``, default all): False when any floating state tensor of that seed
-        holds NaN or Inf."""
-        idx = self._index(range(self.n) if rows is None else rows)
-        ok = torch.ones(len(idx), dtype=torch.bool, device=self.device)
-        for v in self._state_tensors().values():
-            if v.is_floating_point():
-                ok &= torch.isfinite(v[idx]).reshape(len(idx), -1).all(1)
-        return ok.cpu().numpy()
-
-    def subset(self, index) -> BatchedFFFB:
-        """A new group of seeds ``index`` (copies of their state; the generators are shared, so
-        :meth:`assign` of the subset back is all it takes to merge)."""
-        other = copy.copy(self)
-        for name in ("optimizer", "target", "traces", "temperature"):
-            setattr(other, name, copy.copy(getattr(self, name)))
-        other.select(index)
-        return other
-
-    def assign(self, index, other: BatchedFFFB, rows=None) -> None:
-        """Write ``other``'s seeds (all, or its ``rows``) into this group's rows ``index``."""
-        index = [int(i) for i in np.atleast_1d(index)]
-        rows = list(range(other.n)) if rows is None else [int(r) for r in np.atleast_1d(rows)]
-        idx, src_idx = self._index(index), other._index(rows)
-        src = other._state_tensors()
-        for k, v in self._state_tensors().items():
-            v[idx] = src[k][src_idx]
-        for i, r in zip(index, rows, strict=True):
-            if self.gens[i] is not other.gens[r]:
-                self.gens[i].set_state(other.gens[r].get_state())
-
-    def state_dict(self) -> dict[str, Any]:
-        """Every state tensor, on the CPU whatever the learner's device (so a checkpoint loads
-        anywhere)."""
-        tensors = {k: v.detach().cpu().clone() for k, v in self._state_tensors().items()}
-        tensors["generator"] = torch.stack([g.get_state() for g in self.gens])
-        state = {"config": self.cfg.to_dict(), "n": self.n, "tensors": tensors}
-        if isinstance(self.optimizer, TLaPropAdapter):
-            state["optimizer"] = copy.deepcopy(self.optimizer.state_dict())
-        return state
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if int(state["n"]) != self.n:
-            raise ValueError(f"state of {state['n']} seeds for a group of {self.n}")
-        for i in range(self.n):
-            self._load_row(i, state, i)
-        if "optimizer" in state:
-            self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
-
-    def policy_state(self, i: int) -> dict[str, Any]:
-        """Seed i's acting state (``FFFBAgent.policy_state``): all its parameters (the heads
-        act, and w needs both) and its ESN reservoirs; no optimizer, trace or target state."""
-        out = {"flat": self.flat[i].detach().cpu().clone()}
-        out.update({f"esn.{k}": v[i].detach().cpu().clone() for k, v in self.esn_buffers.items()})
-        return out
-
-    def load_policy_state(self, i: int, state: dict[str, Any]) -> None:
-        """Put a :meth:`policy_state` into row i (values copied: every view stays valid)."""
-        want = {"flat": self.flat[i], **{f"esn.{k}": v[i] for k, v in self.esn_buffers.items()}}
-        if set(state) != set(want):
-            raise ValueError(f"policy state has {sorted(state)}, this agent needs {sorted(want)}")
-        for k, v in want.items():
-            if tuple(state[k].shape) != tuple(v.shape):
-                raise ValueError(
-                    f"policy state {k!r} has shape {tuple(state[k].shape)}, this agent's is "
-                    f"{tuple(v.shape)}: another configuration or task"
-                )
-            v.copy_(state[k])
-
-    def seed_state(self, i: int) -> dict[str, Any]:
-        """Seed i's state alone (the state of an :class:`FFFBAgent`, N = 1), on the CPU."""
-        tensors = {k: v[i : i + 1].detach().cpu().clone() for k, v in self._state_tensors().items()}
-        tensors["generator"] = self.gens[i].get_state()[None]
-        return {"config": self.cfg.to_dict(), "n": 1, "tensors": tensors}
-
-    def load_seed_state(self, i: int, state: dict[str, Any]) -> None:
-        """Put a one-seed state (:meth:`seed_state`, or an FFFBAgent's) into row i."""
-        if int(state["n"]) != 1:
-            raise ValueError("load_seed_state takes a one-seed state")
-        self._load_row(i, state, 0)
-
-    def _load_row(self, i: int, state: dict[str, Any], j: int) -> None:
-        tensors = state["tensors"]
-        for k, v in self._state_tensors().items():
-            if k not in tensors and (k == "steps_done" or k.startswith("diag.")):
-                v[i] = 0  # a state saved without the diagnostics' counters
-                continue
-            # detached: a state saved with requires_grad (older checkpoints may hold the traces'
-            # divergence so) would make the row assignment a graph node and every later step's
-            # update of that tensor a link of an endless chain
-            v[i] = tensors[k][j].detach()
-        self.gens[i].set_state(tensors["generator"][j].clone())
-
-    def select(self, index) -> None:
-        """Keep only seeds ``index`` (in that order): the others leave the group."""
-        index = [int(i) for i in np.atleast_1d(index)]
-        idx = self._index(index)
-        self.seeds = [self.seeds[i] for i in index]
-        self.gens = [self.gens[i] for i in index]
-        self._sample_seqs = [self._sample_seqs[i] for i in index]
-        if self.modules is not None:
-            self.modules = [self.modules[i] for i in index]
-        self.n = len(index)
-        self.flat = self.flat[idx].contiguous()
-        self.grad = torch.zeros_like(self.flat)
-        self.flat_target = self.flat_target[idx].contiguous()
-        self.esn_buffers = {k: self._restride(k, v[idx]) for k, v in self.esn_buffers.items()}
-        self.hs, self.ha = self.hs[idx], self.ha[idx]
-        self.last = {k: v[idx] for k, v in self.last.items()}
-        self.base = {k: v[idx] for k, v in self.base.items()}
-        self.has_last, self.has_base = self.has_last[idx], self.has_base[idx]
-        self.episodes_done = self.episodes_done[idx]
-        self.steps_done = self.steps_done[idx]
-        self.held = self.held[idx]
-        self.diag = {k: v[idx] for k, v in self.diag.items()}
-        for obj in (self.optimizer, self.target, self.traces, self.temperature):
-            for k in obj.STATE:
-                setattr(obj, k, getattr(obj, k)[idx].contiguous())
-        self.optimizer.param, self.optimizer.grad = self.flat, self.grad
-        self.target.source, self.target.target = self.flat[:, : self.n_value], self.flat_target
-        self._bind()
 
 
 #: the parameter groups of the diagnostics, by the networks they hold
