@@ -548,6 +548,17 @@ def _add_kernels_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_keep_checkpoints_option(p: argparse.ArgumentParser) -> None:
+    """``--keep-checkpoints`` (``fffb train``, ``fffb run``): ``protocols.run.keep_checkpoints``."""
+    p.add_argument(
+        "--keep-checkpoints",
+        action="store_true",
+        help="keep every checkpoint, as RUN/checkpoints/episode-NNNN.pt (~6 MB each for fffb on "
+        "cart-pole), to replay or probe a run from any of them (python -m protocols.replay "
+        "RUN --checkpoint ...); the run's numbers are the same either way",
+    )
+
+
 def _add_device_option(p: argparse.ArgumentParser) -> None:
     """``--device`` (``fffb train``, ``fffb run``): :mod:`fffb.device`."""
     p.add_argument(
@@ -603,6 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_env_workers_option(p)
     _add_kernels_option(p)
     _add_device_option(p)
+    _add_keep_checkpoints_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("run", help="run a protocol (a sweep), skipping runs already done")
@@ -639,6 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_env_workers_option(p)
     _add_kernels_option(p)
     _add_device_option(p)
+    _add_keep_checkpoints_option(p)
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_run)
@@ -737,6 +750,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.environ["FFFB_KERNELS"] = args.kernels
     if getattr(args, "device", None):  # read by fffb.device.default_device, here and in workers
         os.environ["FFFB_DEVICE"] = args.device
+    if getattr(args, "keep_checkpoints", False):  # read by protocols.run, here and in workers
+        os.environ["FFFB_KEEP_CHECKPOINTS"] = "1"
     try:
         if getattr(args, "device", None) or getattr(args, "kernels", None):
             _check_device()

@@ -30,6 +30,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,7 @@ from protocols import policy as policy_file
 from protocols.spec import EvalSpec
 
 __all__ = [
+    "KEEP_CHECKPOINTS",
     "Checkpoint",
     "Resolved",
     "RunResult",
@@ -61,6 +63,8 @@ __all__ = [
     "eval_seed",
     "finish",
     "finished_result",
+    "keep_checkpoints",
+    "kept_checkpoint",
     "load_checkpoint",
     "make_env",
     "make_eval_envs",
@@ -424,13 +428,36 @@ class Checkpoint:
     eval_rows: list[dict[str, Any]]
 
 
+#: set (to 1) by ``fffb run / train --keep-checkpoints``, here and in the workers: every
+#: checkpoint is also kept as ``checkpoints/episode-NNNN.pt`` (:func:`kept_checkpoint`)
+KEEP_CHECKPOINTS = "FFFB_KEEP_CHECKPOINTS"
+
+
+def keep_checkpoints() -> bool:
+    """Whether this process keeps every checkpoint (:data:`KEEP_CHECKPOINTS`)."""
+    return os.environ.get(KEEP_CHECKPOINTS, "") not in ("", "0")
+
+
+def kept_checkpoint(run_dir: Path, episode: int) -> Path:
+    """Where a run kept its checkpoint after ``episode`` trained episodes (with
+    ``--keep-checkpoints``; a finished run keeps them too). They are a run's history, not its
+    result: ``fffb export`` leaves them out."""
+    return Path(run_dir) / store.CHECKPOINTS / f"episode-{int(episode):04d}.pt"
+
+
 def save_checkpoint(out: Path, trained: int, agent_state: dict[str, Any], rows, eval_rows) -> None:
     """Save ``checkpoint.pt`` (an agent's ``state_dict``, the same format for both trainers) and
-    the frames so far, so a report of a running store sees them."""
+    the frames so far, so a report of a running store sees them; with :func:`keep_checkpoints`,
+    a copy at :func:`kept_checkpoint` too (~6 MB per checkpoint of an fffb run on cart-pole),
+    from which ``protocols.replay`` / ``protocols.probe`` / ``protocols.graft`` start."""
     buffer = io.BytesIO()
     torch.save({"episode": trained, "agent": agent_state, "rows": rows, "eval_rows": eval_rows},
                buffer)  # fmt: skip
     store.atomic_write_bytes(Path(out) / store.CHECKPOINT, buffer.getvalue())
+    if keep_checkpoints():
+        kept = kept_checkpoint(out, trained)
+        kept.parent.mkdir(exist_ok=True)
+        store.atomic_write_bytes(kept, buffer.getvalue())
     write_frames(out, rows, eval_rows)
 
 

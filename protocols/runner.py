@@ -39,7 +39,7 @@ import numpy as np
 
 from protocols import store
 from protocols.interrupt import stop_on_signals
-from protocols.run import RunSpec
+from protocols.run import KEEP_CHECKPOINTS, RunSpec
 from protocols.spec import Protocol
 from protocols.train import train_run
 
@@ -722,7 +722,9 @@ def _run_ray(
                 "env_vars": {
                     "MUJOCO_GL": "disable",
                     **{
-                        k: os.environ[k] for k in ("FFFB_KERNELS", "FFFB_DEVICE") if k in os.environ
+                        k: os.environ[k]
+                        for k in ("FFFB_KERNELS", "FFFB_DEVICE", KEEP_CHECKPOINTS)
+                        if k in os.environ
                     },
                 }
             },

@@ -29,6 +29,7 @@ import pandas as pd
 
 __all__ = [
     "CHECKPOINT",
+    "CHECKPOINTS",
     "DONE",
     "EPISODES",
     "ERROR",
@@ -65,6 +66,9 @@ DONE = "done"
 ERROR = "error.json"  # a run that raised: the error and its traceback (protocols.runner)
 POLICY = "policy.pt"  # a finished run's trained policy (protocols.policy)
 CHECKPOINT = "checkpoint.pt"  # an unfinished run's agent and rows so far (protocols.run)
+#: every checkpoint a run saved, ``episode-NNNN.pt``, kept when asked (``fffb run
+#: --keep-checkpoints``; protocols.run.kept_checkpoint), for replaying from any of them
+CHECKPOINTS = "checkpoints"
 PROTOCOL = "protocol.json"  # a protocol directory's protocol, as run (fffb run)
 LOCK = ".lock"  # held (flock) by the process training the run: see claim()
 

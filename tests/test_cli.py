@@ -164,3 +164,14 @@ def test_the_script_reports_a_read_only_commands_status(tmp_path):
     out = fffb("status", str(tmp_path / "missing"))  # python -m fffb.cli: the script's path
     assert out.returncode == 2, out.stdout + out.stderr
     assert "missing" in out.stderr
+
+
+def test_keep_checkpoints_reaches_the_trainers_through_the_environment(monkeypatch):
+    from fffb import cli
+    from protocols import run as run_mod
+
+    monkeypatch.delenv(run_mod.KEEP_CHECKPOINTS, raising=False)  # restored after the test
+    assert not run_mod.keep_checkpoints()
+    argv = ["train", "--keep-checkpoints", "--task", "cartpol", "--out", "unused"]
+    assert cli.main(argv) == 2  # a bad task: nothing trained
+    assert run_mod.keep_checkpoints()  # set for this process and the workers it starts

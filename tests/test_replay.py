@@ -93,3 +93,31 @@ def test_a_run_computed_another_way_is_refused_unless_asked(stored, tmp_path, ca
     assert not out.exists()
     with pytest.raises(ValueError, match="computed with"):
         replay_mod.main(args)
+
+
+def test_kept_checkpoints_replay_as_the_store_and_stay_out_of_exports(tmp_path, monkeypatch):
+    from protocols import run as run_mod
+    from protocols import store
+
+    specs = [RunSpec(task="cartpole-bullet", method="fffb", seed=s, episodes=3,
+                     max_episode_steps=30, checkpoint_every=1) for s in (2, 3)]  # fmt: skip
+    plain = tmp_path / "plain" / specs[0].run_id
+    train_group(specs[:1], [plain])
+    assert not (plain / store.CHECKPOINTS).exists()  # kept only when asked
+    monkeypatch.setenv(run_mod.KEEP_CHECKPOINTS, "1")
+    dirs = [tmp_path / "kept" / s.run_id for s in specs]
+    train_group(specs, dirs)
+    for run in dirs:  # one per checkpoint (after episodes 1 and 2; none at the end), the run done
+        assert sorted(p.name for p in (run / store.CHECKPOINTS).iterdir()) == [
+            "episode-0001.pt", "episode-0002.pt"]  # fmt: skip
+        assert store.is_done(run) and not (run / store.CHECKPOINT).exists()
+    # the same numbers as without keeping them
+    pd.testing.assert_frame_equal(
+        *(pd.read_parquet(d / "episodes.parquet").drop(columns="wall_s") for d in (plain, dirs[0]))
+    )
+    kept = run_mod.kept_checkpoint(dirs[1], 1)
+    assert run_mod.load_checkpoint(kept).episode == 1
+    steps = replay_mod.replay(dirs[1], range(1, 3), checkpoint=kept)  # checked against the store
+    assert sorted(steps["episode"].unique()) == [1, 2]
+    exported = store.export_finished(tmp_path / "kept", tmp_path / "export")
+    assert len(exported) == 2 and not any((d / store.CHECKPOINTS).exists() for d in exported)
