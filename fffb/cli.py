@@ -784,11 +784,13 @@ def console() -> None:
     while a worker thread is still joinable ("terminate called without an active exception",
     exit status -6 after the command's work and output were complete; apache/arrow#34314, open
     in pyarrow 26). Other commands exit normally, so that their atexit handlers (Ray,
-    multiprocessing) run.
+    multiprocessing) run, and so does every command under a tracer or profiler (coverage,
+    ``python -m cProfile``), which writes its results at exit.
     """
     argv = sys.argv[1:]
     rc = main(argv)  # bad arguments exit in there, with argparse's message
-    if build_parser().parse_known_args(argv)[0].command in READ_ONLY:
+    watched = sys.gettrace() is not None or sys.getprofile() is not None
+    if not watched and build_parser().parse_known_args(argv)[0].command in READ_ONLY:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(rc)

@@ -153,6 +153,8 @@ def test_the_script_ends_read_only_commands_without_teardown(monkeypatch, capsys
 
     monkeypatch.setattr(cli.os, "_exit", _exit)
     monkeypatch.setattr(sys, "argv", ["fffb", *argv])
+    for watcher in ("gettrace", "getprofile"):  # as without coverage or a profiler
+        monkeypatch.setattr(sys, watcher, lambda: None)
     with pytest.raises(Exited if hard else SystemExit) as caught:
         cli.console()
     assert (caught.value.args[0] if hard else caught.value.code) == rc
@@ -175,3 +177,17 @@ def test_keep_checkpoints_reaches_the_trainers_through_the_environment(monkeypat
     argv = ["train", "--keep-checkpoints", "--task", "cartpol", "--out", "unused"]
     assert cli.main(argv) == 2  # a bad task: nothing trained
     assert run_mod.keep_checkpoints()  # set for this process and the workers it starts
+
+
+def test_the_script_exits_normally_under_a_profiler(monkeypatch):
+    from fffb import cli
+
+    def _exit(status):
+        raise Exited(status)
+
+    monkeypatch.setattr(cli.os, "_exit", _exit)
+    monkeypatch.setattr(sys, "argv", ["fffb", "methods"])
+    monkeypatch.setattr(sys, "getprofile", lambda: object())  # e.g. python -m cProfile
+    with pytest.raises(SystemExit) as caught:
+        cli.console()
+    assert caught.value.code == 0
