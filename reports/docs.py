@@ -88,6 +88,18 @@ def _probes(files: dict[str, str]) -> Callable[[Path], str]:
     return build
 
 
+def _starts(protocols: tuple[str, ...]) -> Callable[[Path], str]:
+    """The start states of the late collapses of these stores' finished runs
+    (``reports.starts``)."""
+
+    def build(root: Path) -> str:
+        from reports import starts
+
+        return starts.markdown(starts.table([_results(root, p) for p in protocols]))
+
+    return build
+
+
 def _ablations(what: str) -> Callable[[Path], str]:
     """The ablation table's per-method table (``table``: the report's, success under both
     rules, final-window IQM, episodes to threshold, probability of improvement over fffb) or
@@ -155,6 +167,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
             "fffb-tau-0.1 seed 0": "probe-sensitivity-cartpole-avx2-fffb-tau-0.1-seed0-ep119",
         }
     ),
+    "collapse-starts": _starts(("ablations", "sensitivity-cartpole-avx2", "sensitivity-cartpole")),
     "paper-cartpole-policies": _section("paper-cartpole", "policies-protocol"),
     "paper-snake-runs": _section("paper-snake", "runs"),
     "paper-snake-policies": _section("paper-snake", "policies"),
