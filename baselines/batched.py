@@ -27,7 +27,7 @@ from torch import nn
 
 from fffb import distributions as dist
 from fffb.agent import Agent, squash_action
-from fffb.method import BatchedParts, OneSeedAgent, SeedGroup, column, flat_views
+from fffb.method import OneSeedAgent, SeedGroup, column
 
 __all__ = ["METRICS", "BatchedOnline", "OneSeed"]
 
@@ -122,23 +122,6 @@ class BatchedOnline(SeedGroup):
             self.scaled.append((lo, hi, float(factor)))
 
     # ------------------------------------------------------------------ buffers and views
-    def _bind(self) -> None:
-        """(Re)build the parameter views of the flat buffers and the batched networks."""
-        params = flat_views(self.flat, self.param_names, self.param_shapes)
-        grads = flat_views(self.grad, self.param_names, self.param_shapes)
-        self.params = {}
-        for name, view in params.items():
-            leaf = nn.Parameter(view)  # shares the flat storage
-            leaf.grad = grads[name]
-            self.params[name] = leaf
-        self._grad_views = list(grads.values())
-        self._scratch = None
-        k = self.n_value_tensors
-        target = flat_views(self.flat_target, self.param_names[:k], self.param_shapes[:k])
-        self.parts = BatchedParts(self._template, self.params, {}, self.cfg, self.part_names)
-        self.target_parts = BatchedParts(self._template, {**self.params, **target}, {},
-                                         self.cfg, self.part_names)  # fmt: skip
-
     def _row_tensors(self) -> dict[str, torch.Tensor]:
         return self.rows
 
@@ -256,20 +239,10 @@ class BatchedOnline(SeedGroup):
         return {name: out[:, j] for j, name in enumerate(METRICS)}
 
     def _write(self, parts, scratch: bool = False) -> torch.Tensor:
-        """Copy the per-tensor gradients of one autograd.grad call into the flat gradient buffer
-        (or, ``scratch``, into a scratch [N, P] buffer kept while the batch's shape is), and
-        return that buffer."""
-        views = self._grad_views
-        if scratch:
-            if self._scratch is None:
-                self._scratch = torch.empty_like(self.grad)
-                self._scratch_views = list(
-                    flat_views(self._scratch, self.param_names, self.param_shapes).values()
-                )
-            views = self._scratch_views
-        for view, part in zip(views, parts, strict=True):
-            view.zero_() if part is None else view.copy_(part)
-        return self._scratch if scratch else self.grad
+        """Write the per-tensor gradients of one autograd.grad call into the flat gradient
+        buffer (or, ``scratch``, into a scratch [N, P] buffer kept while the batch's shape is),
+        and return that buffer."""
+        return self._gather(parts, self._scratch_grad() if scratch else self.grad)
 
 
 class OneSeed(OneSeedAgent):

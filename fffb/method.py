@@ -197,11 +197,11 @@ class SeedGroup:
     waiting seeds in ``observe``, and the group's state: state dicts whole and per seed,
     ``subset`` / ``assign`` / ``select``, policy states, finiteness.
 
-    A subclass sets ``modes``, ``part_names`` (the networks' parts, :class:`BatchedParts`) and
-    implements ``_bind`` (the views and the batched parts), ``_row_tensors`` (its own per-seed
-    state tensors, by name; live references), ``_select_rows`` (keep rows ``idx`` of them),
-    ``_observe`` and ``act``; ``_part_buffers`` / ``_policy_tensors`` / ``learners`` where it
-    has more (:class:`BatchedFFFB`'s reservoirs and temperature).
+    A subclass sets ``modes`` and ``part_names`` (the networks' parts, :class:`BatchedParts`)
+    and implements ``_row_tensors`` (its own per-seed state tensors, by name; live references),
+    ``_select_rows`` (keep rows ``idx`` of them), ``_observe`` and ``act``; ``_init_buffers`` /
+    ``_part_buffers`` / ``_policy_tensors`` / ``learners`` where it has more
+    (:class:`BatchedFFFB`'s reservoirs and temperature).
     """
 
     modes: tuple[str, ...] = ("composed",)
@@ -276,8 +276,9 @@ class SeedGroup:
     def _init_buffers(self, modules: list[nn.Module]) -> None:
         """The networks' per-seed buffers (before the first :meth:`_bind`); none here."""
 
-    def _bind(self) -> None:
-        raise NotImplementedError
+    def _part_buffers(self) -> dict[str, torch.Tensor]:
+        """The per-seed buffers the batched parts read (by module buffer name); none here."""
+        return {}
 
     def _row_tensors(self) -> dict[str, torch.Tensor]:
         raise NotImplementedError
@@ -295,6 +296,31 @@ class SeedGroup:
         return False
 
     # ------------------------------------------------------------------ buffers and views
+    def _bind(self) -> None:
+        """(Re)build the parameter views of the flat buffers and the batched parts (of
+        ``part_names``; ``target_parts``: with V's target parameters)."""
+        params = flat_views(self.flat, self.param_names, self.param_shapes)
+        grads = flat_views(self.grad, self.param_names, self.param_shapes)
+        self.params = {}
+        for name, view in params.items():
+            leaf = nn.Parameter(view)  # shares the flat storage
+            leaf.grad = grads[name]
+            self.params[name] = leaf
+        k = self.n_value_tensors
+        target = flat_views(self.flat_target, self.param_names[:k], self.param_shapes[:k])
+        buffers = self._part_buffers()
+        self.parts = BatchedParts(self._template, self.params, buffers, self.cfg, self.part_names)
+        self.target_parts = BatchedParts(self._template, {**self.params, **target}, buffers,
+                                         self.cfg, self.part_names)  # fmt: skip
+
+    def _scratch_grad(self) -> torch.Tensor:
+        """A scratch [N, P] buffer beside ``grad`` (rebuilt when the batch's buffers change)."""
+        key = (self.grad.data_ptr(), self.grad.shape)
+        if getattr(self, "_scratch_key", None) != key:
+            self._scratch = torch.empty_like(self.grad)
+            self._scratch_key = key
+        return self._scratch
+
     def _bind_modules(self, i: int) -> None:
         """Make seed i's nn.Module copy (kept for N = 1) view row i of the flat buffers."""
         offset = 0
@@ -371,6 +397,20 @@ class SeedGroup:
 
     def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
         raise NotImplementedError
+
+    def _gather(self, parts, out: torch.Tensor) -> torch.Tensor:
+        """Copy the per-tensor gradients ``parts`` of one ``autograd.grad`` call over the
+        parameters (``None``: unused, zero) into ``out`` [N, P] (``grad``, or
+        :meth:`_scratch_grad`) in the flat layout, and return ``out``."""
+        key = (out.data_ptr(), out.shape)
+        cache = self.__dict__.setdefault("_gather_views", {})
+        if key not in cache:
+            if len(cache) >= 2:  # grad and the scratch buffer of the current batch
+                cache.clear()
+            cache[key] = list(flat_views(out, self.param_names, self.param_shapes).values())
+        for view, part in zip(cache[key], parts, strict=True):
+            view.zero_() if part is None else view.copy_(part)
+        return out
 
     # ------------------------------------------------------------------ state
     def is_finite(self, rows=None) -> np.ndarray:
@@ -519,6 +559,7 @@ class BatchedFFFB(SeedGroup):
     modes = MODES
     sampled_metrics = frozenset(SAMPLED)
     learners = (*SeedGroup.learners, ("temperature", "temperature"))
+    part_names = PARTS
 
     @property
     def agent_class(self) -> type[FFFBAgent]:
@@ -593,22 +634,8 @@ class BatchedFFFB(SeedGroup):
         self.has_base = torch.zeros(n, dtype=torch.bool, device=dev)
 
     # ------------------------------------------------------------------ buffers and views
-    def _bind(self) -> None:
-        """(Re)build the parameter views of the flat buffers and the batched parts."""
-        params = flat_views(self.flat, self.param_names, self.param_shapes)
-        self.params = {}
-        grads = flat_views(self.grad, self.param_names, self.param_shapes)
-        for name, view in params.items():
-            leaf = nn.Parameter(view)  # shares the flat storage
-            leaf.grad = grads[name]
-            self.params[name] = leaf
-        value_names = self.param_names[: self.n_value_tensors]
-        target = flat_views(
-            self.flat_target, value_names, self.param_shapes[: self.n_value_tensors]
-        )
-        self.parts = BatchedParts(self._template, self.params, self.esn_buffers, self.cfg)
-        self.target_parts = BatchedParts(self._template, {**self.params, **target},
-                                         self.esn_buffers, self.cfg)  # fmt: skip
+    def _part_buffers(self) -> dict[str, torch.Tensor]:
+        return self.esn_buffers
 
     def _restride(self, name: str, stacked: torch.Tensor) -> torch.Tensor:
         """Give each seed's slice of a stacked reservoir the single-seed buffer's strides (they
@@ -975,14 +1002,10 @@ class BatchedFFFB(SeedGroup):
             from fffb import fused
 
             leaves = list(self.params.values())
-            g_buf, g_views, grad_views = self._gradient_buffers()
-            parts = torch.autograd.grad((v + log_pi).sum(), leaves, retain_graph=True,
-                                        allow_unused=True)  # fmt: skip
-            for view, part in zip(g_views, parts, strict=True):
-                view.zero_() if part is None else view.copy_(part)
-            parts = torch.autograd.grad(loss_model.sum(), leaves, allow_unused=True)
-            for view, part in zip(grad_views, parts, strict=True):
-                view.zero_() if part is None else view.copy_(part)
+            g_buf = self._scratch_grad()
+            self._gather(torch.autograd.grad((v + log_pi).sum(), leaves, retain_graph=True,
+                                             allow_unused=True), g_buf)  # fmt: skip
+            self._gather(torch.autograd.grad(loss_model.sum(), leaves, allow_unused=True), grad)
             fused.gradient(g_buf, grad, tr.e1, e2,
                            (tr.gamma * tr.lambda1 * decay).float()[:, None],
                            (tr.gamma * tr.lambda2 * decay).float()[:, None],
@@ -1003,21 +1026,6 @@ class BatchedFFFB(SeedGroup):
             nv = self.n_value
             grad_model[:, :nv].addcmul_(e2[:, :nv], (coef64 - coef_value).float()[:, None])
         return decay
-
-    def _gradient_buffers(self):
-        """A scratch [N, P] buffer for the fused path's first gradient, and the per-tensor views
-        of it and of ``grad`` (rebuilt when the batch's buffers change)."""
-        key = (self.grad.data_ptr(), self.grad.shape)
-        if getattr(self, "_gbuf_key", None) != key:
-            self._gbuf = torch.empty_like(self.grad)
-            self._gbuf_views = list(
-                flat_views(self._gbuf, self.param_names, self.param_shapes).values()
-            )
-            self._grad_views = list(
-                flat_views(self.grad, self.param_names, self.param_shapes).values()
-            )
-            self._gbuf_key = key
-        return self._gbuf, self._gbuf_views, self._grad_views
 
 
 #: the parameter groups of the diagnostics, by the networks they hold
