@@ -95,7 +95,8 @@ def _starts(protocols: tuple[str, ...]) -> Callable[[Path], str]:
     def build(root: Path) -> str:
         from reports import starts
 
-        return starts.markdown(starts.table([_results(root, p) for p in protocols]))
+        stores = [_results(root, p) for p in protocols]
+        return starts.markdown(starts.table(stores, mixture_only=True))
 
     return build
 

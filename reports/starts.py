@@ -66,9 +66,10 @@ def start_states(spec: run_mod.RunSpec, episodes) -> np.ndarray:
         env.close()
 
 
-def table(stores: list[Path]) -> pd.DataFrame:
+def table(stores: list[Path], *, mixture_only: bool = False) -> pd.DataFrame:
     """One row per late collapse among the finished runs of ``stores`` (a run committed in two
-    stores, the same method, seed and computation, counted once, from the first store)."""
+    stores, the same method, seed and computation, counted once, from the first store);
+    ``mixture_only``: of the FB/FF methods' runs only (those that record a mixture ratio w)."""
     from protocols.spec import import_plugins
 
     rows, seen = [], set()
@@ -87,7 +88,10 @@ def table(stores: list[Path]) -> pd.DataFrame:
             if key in seen:
                 continue
             seen.add(key)
-            scores = pd.read_parquet(run_dir / store.EPISODES)["score"].to_numpy()
+            episodes = pd.read_parquet(run_dir / store.EPISODES)
+            if mixture_only and "w" not in episodes:
+                continue
+            scores = episodes["score"].to_numpy()
             found = collapse_start(scores)
             if found is None:
                 continue
@@ -132,8 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("stores", nargs="+", type=Path, help="results directories (protocols)")
+    parser.add_argument("--mixture-only", action="store_true",
+                        help="the FB/FF methods' runs only (not the baselines')")  # fmt: skip
     args = parser.parse_args(argv)
-    print(markdown(table(args.stores)))
+    print(markdown(table(args.stores, mixture_only=args.mixture_only)))
     return 0
 
 
