@@ -172,7 +172,7 @@ def test_keep_checkpoints_reaches_the_trainers_through_the_environment(monkeypat
     from fffb import cli
     from protocols import run as run_mod
 
-    monkeypatch.delenv(run_mod.KEEP_CHECKPOINTS, raising=False)  # restored after the test
+    monkeypatch.setenv(run_mod.KEEP_CHECKPOINTS, "0")  # off; as it was after the test
     assert not run_mod.keep_checkpoints()
     argv = ["train", "--keep-checkpoints", "--task", "cartpol", "--out", "unused"]
     assert cli.main(argv) == 2  # a bad task: nothing trained

@@ -41,10 +41,11 @@ def _faults(mode: str) -> int:
 
 def test_freed_buffers_are_reused_without_new_pages():
     """Measured here: glibc's defaults 53k-146k page faults over the four rounds (each round
-    10 x 4,883 pages), kept 0-4,883 (where one buffer's pages fell outside the kept heap)."""
+    10 x 4,883 pages), kept 0-19,532 (up to one buffer's pages per round fell outside the kept
+    heap: 19,532 once, in a full test run on a 2-core AMD EPYC)."""
     buffer = 20_000_000 // 4096
     assert _faults("plain") > 5 * buffer
-    assert _faults("keep") < 3 * buffer
+    assert _faults("keep") < 5 * buffer
 
 
 def test_the_compiled_program_keeps_freed_memory(monkeypatch):

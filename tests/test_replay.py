@@ -101,6 +101,7 @@ def test_kept_checkpoints_replay_as_the_store_and_stay_out_of_exports(tmp_path, 
 
     specs = [RunSpec(task="cartpole-bullet", method="fffb", seed=s, episodes=3,
                      max_episode_steps=30, checkpoint_every=1) for s in (2, 3)]  # fmt: skip
+    monkeypatch.setenv(run_mod.KEEP_CHECKPOINTS, "0")
     plain = tmp_path / "plain" / specs[0].run_id
     train_group(specs[:1], [plain])
     assert not (plain / store.CHECKPOINTS).exists()  # kept only when asked
