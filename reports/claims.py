@@ -112,8 +112,7 @@ def _peak_w(section: Section, claim: dict[str, Any]) -> float:
 
 def _final_score(section: Section, claim: dict[str, Any]) -> float:
     scores = _runs(section, claim)["final_score"].to_numpy(float).reshape(-1, 1)
-    _, m = _rliable.rliable()
-    return _need(float(m.aggregate_iqm(scores)), "no final scores")
+    return _need(_rliable.iqm(scores), "no final scores")
 
 
 def _poi(section: Section, claim: dict[str, Any]) -> float:
@@ -122,12 +121,9 @@ def _poi(section: Section, claim: dict[str, Any]) -> float:
     ref = _runs(section, ref_claim)
     if ref_claim["method"] == runs["method"].iloc[0]:
         raise NotEvaluable("method and relative_to are the same method")
-    _, m = _rliable.rliable()
-    return float(
-        m.probability_of_improvement(
-            runs["final_score"].to_numpy(float).reshape(-1, 1),
-            ref["final_score"].to_numpy(float).reshape(-1, 1),
-        )
+    return _rliable.probability_of_improvement(
+        runs["final_score"].to_numpy(float).reshape(-1, 1),
+        ref["final_score"].to_numpy(float).reshape(-1, 1),
     )
 
 

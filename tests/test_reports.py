@@ -554,3 +554,20 @@ def test_a_robustness_claim_on_a_policy_that_fails_clean_says_so(tmp_path, monke
     )
     assert "policy fb" not in table["reason"].iloc[0]
     assert table["reason"].iloc[1] == ""  # fb balances clean
+
+
+@pytest.mark.parametrize("shape", [(10, 1), (7, 3), (1, 1), (30, 2)])
+def test_statistics_are_rliables(shape):
+    """The report's IQM and probability of improvement are rliable's, to the last bit, also
+    with ties (scores of 1000 and 9.8 repeat in real tables) and several tasks."""
+    _, rmetrics = _rliable.rliable()
+    poi = _rliable.probability_of_improvement
+    rng = np.random.default_rng(sum(shape))
+    for _ in range(50):
+        x = rng.choice([9.8, 500.0, 1000.0, *rng.normal(500, 300, 3)], size=shape)
+        y = rng.choice([9.8, 1000.0, *rng.normal(600, 300, 4)], size=(shape[0] + 2, shape[1]))
+        assert _rliable.iqm(x) == rmetrics.aggregate_iqm(x)
+        assert poi(x, y) == rmetrics.probability_of_improvement(x, y)
+        assert poi(y, x) == rmetrics.probability_of_improvement(y, x)
+        assert poi(x, x) == 0.5
+    assert np.isnan(_rliable.iqm(np.empty((0, 1))))
