@@ -12,6 +12,7 @@ import json
 import re
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -571,3 +572,24 @@ def test_statistics_are_rliables(shape):
         assert poi(y, x) == rmetrics.probability_of_improvement(y, x)
         assert poi(x, x) == 0.5
     assert np.isnan(_rliable.iqm(np.empty((0, 1))))
+
+
+def test_bootstrap_band_is_the_plain_percentile_bootstrap():
+    """``bootstrap_band``'s interval is numpy's ``nanquantile`` of the resampled means, to the
+    last bit, with runs of unequal length (NaN tails) and episodes only one run reached."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(500, 200, size=(7, 60))
+    x[2:, 50:], x[1, 55:] = np.nan, np.nan  # 2 runs from episode 50, 1 from 55
+    _, lo, hi, n = metrics.bootstrap_band(x, reps=400, seed=5)
+    idx = np.random.default_rng(5).integers(0, 7, size=(400, 7))
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        alpha = (1.0 - 0.95) / 2.0  # as the band computes it (0.025 + 2e-17)
+        boot = np.nanmean(x[idx], axis=1)
+        want_lo, want_hi = np.nanquantile(boot, [alpha, 1.0 - alpha], axis=0)
+    ok = n >= 2
+    assert ok[:55].all() and not ok[55:].any()
+    assert np.isnan(np.nanmean(x[idx], axis=1)[:, 50]).any()  # the NaN-column path is taken
+    np.testing.assert_array_equal(lo[ok], want_lo[ok])
+    np.testing.assert_array_equal(hi[ok], want_hi[ok])
+    assert np.isnan(lo[~ok]).all()
