@@ -717,6 +717,9 @@ class BatchedFFFB(SeedGroup):
         parts, n, shape = self.parts, self.n, (self.n, 1, self.act_size)
         s = self._obs(obs)
         fb = parts.student_t("fb", s)
+        # pi_FB at s for the update after this step, which needs it before its program runs
+        # (fffb.compiled): valid while the parameters are these (flat's version) and s is
+        self.acted = (self.flat, self.flat._version, s, fb)
         ff = parts.student_t("ff", parts.features(self.ha))
         w = self._ratio(fb, ff)[0]  # [N, 1]
         self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it

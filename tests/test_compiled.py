@@ -96,6 +96,23 @@ def _steps(core, steps, rng_seed=0):
         yield action, metrics
 
 
+def test_act_keeps_pi_fb_for_the_next_update_while_it_is_valid():
+    """The compiled update takes pi_FB at s from act (its draws need it before the program
+    runs) while the parameters are those act used; eager, so it runs without --compiled."""
+    core = BatchedFFFB(5, LOW, HIGH, [0, 1], fused=True)
+    steps = _steps(core, 2)
+    next(steps)
+    obs = np.zeros((2, 5), np.float32)
+    core.act(obs)
+    flat, version, s, fb = core.acted
+    assert flat is core.flat and version == core.flat._version
+    fresh = core.parts.student_t("fb", s)
+    for key in ("df", "loc", "scale"):
+        assert torch.equal(getattr(fb, key), getattr(fresh, key))
+    core.observe(obs, np.zeros((2, 1)), np.ones(2), obs, np.zeros(2, bool), np.zeros(2, bool))
+    assert core.flat._version != version  # the update moved the parameters: not reused
+
+
 @pytest.mark.compiled
 @pytest.mark.parametrize("overrides", [{}, OTHER], ids=["default", "sum-mse-no-traces"])
 def test_one_compiled_update_equals_the_eager_update(overrides):
