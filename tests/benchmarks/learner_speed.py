@@ -7,8 +7,9 @@ Run: PYTHONPATH=. python tests/benchmarks/learner_speed.py [--pause PID,PID,...]
 Every path is warmed up first (``compiled`` compiles: minutes on a fresh machine, and again for
 each new seed count), then each is timed twice, interleaved; a row is the better of its two
 means (the mean counts the steps that measure the diagnostics, every
-``fffb.method.DIAGNOSE_EVERY``-th, which take the eager code). ``--pause`` stops the given
-processes (SIGSTOP) while timing and resumes them (SIGCONT) after, e.g. a training run beside.
+``fffb.method.DIAGNOSE_EVERY``-th, which take the eager code). ``--pause`` stops the process
+groups of the given processes (SIGSTOP) while timing and resumes them (SIGCONT) after, e.g. a
+training run beside (its pid: its worker processes are in its group).
 ``--device cuda`` times the learner on that device instead (eager and fused at N = 1, 8, 30;
 ``fffb.device``), beside the CPU's eager single-seed step that every ratio is taken to; each
 step ends with its actions copied to the CPU, so a GPU step is timed to its end.
@@ -52,28 +53,34 @@ def stepper(n: int, kernels: str, device: str = "cpu"):
 
 @contextlib.contextmanager
 def paused(pids):
-    """Stop the processes ``pids`` (SIGSTOP) for the block and resume them (SIGCONT) after, also
-    when the block fails or this process gets SIGTERM; a pid with no process is reported and
-    skipped."""
+    """Stop the process group of each of ``pids`` (SIGSTOP) for the block and resume it
+    (SIGCONT) after, also when the block fails or this process gets SIGTERM: a ``fffb run``
+    trains in worker processes of its group, which stopping its own pid alone would leave
+    running. A pid with no process, or in this process's own group, is reported and skipped."""
     stopped = []
 
     def resume(*_):
-        for pid in stopped:
-            os.kill(pid, signal.SIGCONT)
+        for group in stopped:
+            os.killpg(group, signal.SIGCONT)
         sys.exit(1)
 
     signal.signal(signal.SIGTERM, resume)
     try:
         for pid in pids:
             try:
-                os.kill(pid, signal.SIGSTOP)
-                stopped.append(pid)
+                group = os.getpgid(pid)
             except ProcessLookupError:
                 print(f"--pause: no process {pid}, not paused", file=sys.stderr)
+                continue
+            if group == os.getpgrp():
+                print(f"--pause: {pid} is in this process's group, not paused", file=sys.stderr)
+            elif group not in stopped:
+                os.killpg(group, signal.SIGSTOP)
+                stopped.append(group)
         yield
     finally:
-        for pid in stopped:
-            os.kill(pid, signal.SIGCONT)
+        for group in stopped:
+            os.killpg(group, signal.SIGCONT)
 
 
 def main(argv=None) -> int:
