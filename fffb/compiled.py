@@ -373,10 +373,7 @@ class CompiledStep:
                    "same": core.has_base & (core.base["s"] == s).flatten(1).all(1),
                    "base": dict(core.base)}  # fmt: skip
             if cfg.regularizer and cfg.beta_a:
-                flat, version, s_acted, fb = getattr(core, "acted", (None,) * 4)
-                if not (flat is core.flat and version == flat._version and torch.equal(s_acted, s)):
-                    fb = parts.student_t("fb", s)  # (the same numbers as act's, when valid)
-                inp["a_draws"] = draw_t(fb, cfg.mc_samples, core.gens, rows)
+                inp["a_draws"] = draw_t(core.fb_at(s), cfg.mc_samples, core.gens, rows)
             st = self._state()
             out = _run(_program(core), st, inp)
         core.temperature.update(out["delta"][:, 0])

@@ -717,9 +717,7 @@ class BatchedFFFB(SeedGroup):
         parts, n, shape = self.parts, self.n, (self.n, 1, self.act_size)
         s = self._obs(obs)
         fb = parts.student_t("fb", s)
-        # pi_FB at s for the update after this step, which needs it before its program runs
-        # (fffb.compiled): valid while the parameters are these (flat's version) and s is
-        self.acted = (self.flat, self.flat._version, s, fb)
+        self.acted = (self.flat, self.flat._version, s, fb)  # for fb_at
         ff = parts.student_t("ff", parts.features(self.ha))
         w = self._ratio(fb, ff)[0]  # [N, 1]
         self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it
@@ -784,6 +782,16 @@ class BatchedFFFB(SeedGroup):
             self.held = torch.where(first, take.to(torch.int8), self.held)
             take = self.held == 1
         return take
+
+    def fb_at(self, s: torch.Tensor):
+        """pi_FB at the observations ``s`` [N, 1, obs]: the last act's, while the parameters
+        are the ones it used (the same flat buffer at the same version) and ``s`` is its
+        observation, else a forward of the head (the same numbers either way). The compiled
+        update needs it before its program runs, for the regulariser's draws."""
+        flat, version, s_acted, fb = getattr(self, "acted", (None,) * 4)
+        if flat is self.flat and version == flat._version and torch.equal(s_acted, s):
+            return fb
+        return self.parts.student_t("fb", s)
 
     def _ratio(self, fb, ff):
         """w (eq. 28; clamped by ``w_clip``, held at 1 during ``fb_first_episodes``), d, H_FB,

@@ -104,13 +104,14 @@ def test_act_keeps_pi_fb_for_the_next_update_while_it_is_valid():
     next(steps)
     obs = np.zeros((2, 5), np.float32)
     core.act(obs)
-    flat, version, s, fb = core.acted
-    assert flat is core.flat and version == core.flat._version
-    fresh = core.parts.student_t("fb", s)
+    s = torch.zeros(2, 1, 5)
+    kept, fresh = core.fb_at(s), core.parts.student_t("fb", s)
+    assert kept is core.acted[3]  # act's own
     for key in ("df", "loc", "scale"):
-        assert torch.equal(getattr(fb, key), getattr(fresh, key))
+        assert torch.equal(getattr(kept, key), getattr(fresh, key))
+    assert core.fb_at(s + 1.0) is not kept  # another observation: a fresh forward
     core.observe(obs, np.zeros((2, 1)), np.ones(2), obs, np.zeros(2, bool), np.zeros(2, bool))
-    assert core.flat._version != version  # the update moved the parameters: not reused
+    assert core.fb_at(s) is not kept  # the update moved the parameters: not reused
 
 
 @pytest.mark.compiled

@@ -589,7 +589,7 @@ def test_bootstrap_band_is_the_plain_percentile_bootstrap():
         want_lo, want_hi = np.nanquantile(boot, [alpha, 1.0 - alpha], axis=0)
     ok = n >= 2
     assert ok[:55].all() and not ok[55:].any()
-    assert np.isnan(np.nanmean(x[idx], axis=1)[:, 50]).any()  # the NaN-column path is taken
+    assert np.isnan(boot[:, 50]).any()  # the NaN-column path is taken
     np.testing.assert_array_equal(lo[ok], want_lo[ok])
     np.testing.assert_array_equal(hi[ok], want_hi[ok])
     assert np.isnan(lo[~ok]).all()
