@@ -17,16 +17,19 @@ What stays outside, in eager code: acting (each seed's draws come from its own g
 single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
 seed's generator before the program runs with the degrees of freedom the eager code would use;
 the program re-expresses them through its own heads (the Gamma draw's
-implicit-reparameterisation gradient, :func:`fffb.distributions.standard_t_from`). Steps that
-measure the gradient diagnostics (every :data:`fffb.method.DIAGNOSE_EVERY`-th) and seeds that
-wait (``live``) take the eager path, which shares every state tensor.
+implicit-reparameterisation gradient, :func:`fffb.distributions.standard_t_from`). On a seed's
+diagnostics step (every :data:`fffb.method.DIAGNOSE_EVERY`-th of its own) the eager code also
+measures its loss terms' gradients, at the same parameters and draws, beside the program (which
+updates every seed: a seed's numbers do not depend on the step counts of the others in its
+group). Seeds that wait (``live``) take the eager path, which shares every state tensor.
 
 It is the same math as the eager code, in another order of rounding: the compiler contracts
 multiply-adds and sums in its own order, so a run computed here differs from the eager one at
 float32 rounding per step (tests/test_compiled.py states the tolerance over a few hundred steps),
 and a run records ``kernels = "compiled"``. Within the compiled path a seed's numbers do not depend
 on its batch: the seed count is a dynamic dimension (one kernel for every N >= 2, and a seed alone
-is computed as a batch of two identical rows, as :mod:`fffb.fused` does).
+is computed as a batch of two rows, as :mod:`fffb.fused` does; its state lives in row 0 of
+two-row tensors, :func:`_two_row_storage`, so nothing is copied in or out per step).
 
 The program allocates its temporaries at every call; :mod:`fffb.heap` keeps glibc from handing
 their memory back to the kernel between steps (a process that compiles it sets that once).
@@ -43,7 +46,7 @@ from fffb import distributions as dist
 from fffb import heap, invariant
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
-from fffb.method import BatchedParts, column, draw_t
+from fffb.method import DIAGNOSE_EVERY, BatchedParts, column, draw_t
 
 __all__ = ["CompiledStep"]
 
@@ -374,8 +377,19 @@ class CompiledStep:
                    "base": dict(core.base)}  # fmt: skip
             if cfg.regularizer and cfg.beta_a:
                 inp["a_draws"] = draw_t(core.fb_at(s), cfg.mc_samples, core.gens, rows)
-            st = self._state()
-            out = _run(_program(core), st, inp)
+        # the seeds whose diagnostics step this is: their terms' gradients, measured by the eager
+        # code at the parameters and draws the program is about to use (a measurement only: the
+        # update of every seed is the program's, so a seed's numbers do not depend on where the
+        # other seeds of its group are in their own count of steps)
+        due = core.steps_done % DIAGNOSE_EVERY == 0
+        term_grads = None
+        if bool(due.any()):
+            draws = {"z": z_draws, "a": inp.get("a_draws")}
+            term_grads = core._term_gradients(core._losses(s, s1, reward, terminated, rows, draws))
+        with torch.no_grad():
+            if n == 1:
+                _two_row_storage(core)
+            out = _run(_program(core), self._state(), inp)
         core.temperature.update(out["delta"][:, 0])
         core.base = {"s": s1, "v": out["values"],
                      **{f"fb_{k}": out[f"fb_{k}"] for k in ("df", "loc", "scale")},
@@ -384,10 +398,9 @@ class CompiledStep:
         core.has_last.fill_(False)
         fb = dist.student_t(out["fb0_df"], out["fb0_loc"], out["fb0_scale"])
         ff = dist.student_t(out["ff0_df"], out["ff0_loc"], out["ff0_scale"])
-        due = torch.zeros(n, dtype=torch.bool)
         diagnostics = core._diagnostics(
             fb, ff, out["coef"], tau64, reward, out["value"], out["v_next"], terminated,
-            truncated, due, None,
+            truncated, due, term_grads,
         )  # fmt: skip
         ended = terminated | torch.as_tensor(truncated)
         core.episodes_done += ended.to(torch.int64)
@@ -406,9 +419,36 @@ def _mark_dynamic(tree) -> None:
             torch._dynamo.maybe_mark_dynamic(t, 0)
 
 
+def _second_row(t: torch.Tensor) -> torch.Tensor | None:
+    """The two-row tensor whose row 0 ``t`` [1, ...] is (:func:`_two_row_storage`), else None."""
+    base = t._base
+    if (base is None or base.shape[0] != 2 or base.shape[1:] != t.shape[1:]
+            or base.data_ptr() != t.data_ptr() or not base.is_contiguous()):  # fmt: skip
+        return None
+    return base
+
+
+def _two_row_storage(core) -> None:
+    """A lone seed's learning state (what the program reads and writes) as row 0 of two-row
+    tensors, so the program runs on the two rows without copying them in and out at each step
+    (:func:`_run`); their second row is a scratch seed (a copy of the first when made, then
+    computed from the first seed's inputs), which nothing reads. Done again whenever the state
+    was replaced (a group that shrank to one seed)."""
+    if all(_second_row(t) is not None for t in CompiledStep(core)._state().values()):
+        return
+
+    def two_rows(t: torch.Tensor) -> torch.Tensor:
+        both = torch.empty((2, *t.shape[1:]), dtype=t.dtype, device=t.device)
+        both.copy_(t.expand_as(both))
+        return both[:1]
+
+    core.replace_learning_state(two_rows)
+
+
 def _run(program, st: dict, inp: dict) -> dict:
-    """``program(st, inp)``; a one-seed batch runs as two identical rows (the kernel every larger
-    batch takes: :func:`fffb.fused._two_rows`), and row 0 of the state is copied back."""
+    """``program(st, inp)``; a one-seed batch runs as two rows (the kernel every larger batch
+    takes: :func:`fffb.fused._two_rows`), its state those of :func:`_two_row_storage`, its
+    inputs the seed's repeated."""
     if next(iter(st.values())).shape[0] != 1:
         _mark_dynamic((st, inp))
         return program(st, inp)
@@ -418,10 +458,10 @@ def _run(program, st: dict, inp: dict) -> dict:
             return t.expand(2, *t.shape[1:]).clone()
         return t
 
-    st2 = {k: pad(v) for k, v in st.items()}
+    st2 = {k: _second_row(v) for k, v in st.items()}
+    if any(v is None for v in st2.values()):
+        raise RuntimeError("a lone seed's state must be in two-row storage (_two_row_storage)")
     inp2 = torch.utils._pytree.tree_map(pad, inp)
     _mark_dynamic((st2, inp2))
     out = program(st2, inp2)
-    for k, v in st.items():
-        v.copy_(st2[k][:1])
     return {k: v[:1] for k, v in out.items()}

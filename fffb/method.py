@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import math
 import warnings
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -454,17 +455,26 @@ class SeedGroup:
         if self.modules is not None:
             self.modules = [self.modules[i] for i in index]
         self.n = len(index)
-        self.flat = self.flat[idx].contiguous()
-        self.grad = torch.zeros_like(self.flat)
-        self.flat_target = self.flat_target[idx].contiguous()
         self._select_rows(idx)
+        self.replace_learning_state(lambda t: t[idx].contiguous())
+
+    def replace_learning_state(self, fn) -> None:
+        """Replace the parameters, V's target and the learners' state tensors (each [N, ...])
+        by ``fn`` of each (same shape), with every view and reference of them rebuilt; the
+        gradient buffer starts again at zero."""
+        self.flat = fn(self.flat)
+        self.grad = torch.zeros_like(self.flat)
+        self.flat_target = fn(self.flat_target)
         for _, name in self.learners:
             obj = getattr(self, name)
             for k in obj.STATE:
-                setattr(obj, k, getattr(obj, k)[idx].contiguous())
+                setattr(obj, k, fn(getattr(obj, k)))
         self.optimizer.param, self.optimizer.grad = self.flat, self.grad
         self.target.source, self.target.target = self.flat[:, : self.n_value], self.flat_target
         self._bind()
+        if self.modules is not None:
+            for i in range(self.n):
+                self._bind_modules(i)
 
     def state_dict(self) -> dict[str, Any]:
         """Every state tensor, on the CPU whatever the learner's device (so a checkpoint loads
@@ -814,21 +824,73 @@ class BatchedFFFB(SeedGroup):
 
     # ------------------------------------------------------------------ learning
     def _observe(self, obs, reward, next_obs, terminated, truncated, mask):
-        cfg, parts, last, n = self.cfg, self.parts, self.last, self.n
+        cfg, n = self.cfg, self.n
         rows = range(n) if mask is None else mask.nonzero().flatten().tolist()
         s, s1 = self._obs(obs), self._obs(next_obs)
         terminated = self._tensor(terminated, bool, n)
         reward = self._tensor(reward, np.float64, (n, 1))
-        diagnose = bool((self.steps_done % DIAGNOSE_EVERY == 0).any())
-        if self.compiled and mask is None and not diagnose:
-            # fffb.compiled: this update as one program (diagnostics steps and waiting seeds:
-            # the code below, with the fused kernels)
+        if self.compiled and mask is None:
+            # fffb.compiled: this update as one program (waiting seeds: the code below, with the
+            # fused kernels)
             from fffb.compiled import CompiledStep
 
             truncated_t = self._tensor(truncated, bool, n)
             return CompiledStep(self)(s, s1, reward, terminated, truncated_t)
-        a = last["a"]
+        f = self._losses(s, s1, reward, terminated, rows)
+        v, fb, ff, w, coef, delta, tau64 = f.v, f.fb, f.ff, f.w, f.coef, f.delta, f.tau64
 
+        due = self.steps_done % DIAGNOSE_EVERY == 0
+        if mask is not None:
+            due &= mask
+        term_grads = self._term_gradients(f) if bool(due.any()) else None
+
+        # adaptive eligibility traces: how far did the last update move the outputs at s?
+        div = torch.zeros(n, 1, device=self.device)
+        if cfg.traces:
+            same = self.has_base & (self.base["s"] == s).flatten(1).all(1)
+            if bool(same.any()):
+                base = self.base
+                w_d = w.detach()
+                # a statistic, no gradient: with a graph, the traces' divergence accumulator
+                # (D += div) chained every step's graph to the next, a leak of ~20 kB per
+                # seed-step that no backward ever freed
+                with torch.no_grad():
+                    full = (w_d * dist.kl_approx(fb, dist.student_t(base["fb_df"], base["fb_loc"],
+                                                                     base["fb_scale"]))
+                            + (1.0 - w_d) * dist.kl_approx(ff, dist.student_t(
+                                base["ff_df"], base["ff_loc"], base["ff_scale"]))
+                            + 0.5 * (v.detach() - base["v"]).square())  # fmt: skip
+                div = torch.where(same[:, None], full, 0.0)
+        decay = self._apply_gradient(v, f.log_pi, f.loss_model, f.loss_all, delta, coef, tau64, div)
+        diagnostics = self._diagnostics(fb, ff, coef, tau64, reward, v, f.v_next, terminated,
+                                        truncated, due, term_grads)  # fmt: skip
+
+        self.optimizer.step()  # td-AmsProp
+        self.target.update()  # t-soft update of V_target
+        self.temperature.update(delta[:, 0])
+        self.base = {"s": s1, "v": f.values[:, 1:].detach(),
+                     **{f"fb_{k}": getattr(f.fb_all, k)[:, 1:].detach() for k in
+                        ("df", "loc", "scale")},
+                     **{f"ff_{k}": getattr(f.ff_all, k)[:, 1:].detach() for k in
+                        ("df", "loc", "scale")}}  # fmt: skip
+        self.has_base.fill_(True)
+        self.has_last.fill_(False)
+        ended = terminated | self._tensor(truncated, bool, n)
+        self.episodes_done += ended.to(torch.int64)  # (waiting seeds are restored by observe)
+        out = torch.cat([t.detach().reshape(n, 1) for t in (
+            w, f.d, f.h_fb, f.h_ff, delta, coef, f.tau, v, f.loss_value, f.loss_model,
+            f.loss_traj, f.loss_all, f.nll_obs, f.kl_z, f.reg_a, f.log_pi, decay.float(), div,
+        )], dim=1).double().cpu().numpy()  # fmt: skip
+        return {**{name: out[:, j] for j, name in enumerate(METRICS)}, **diagnostics}
+
+    def _losses(self, s, s1, reward, terminated, rows, draws=None) -> SimpleNamespace:
+        """The step's quantities from eq. 1 to eq. 32 at the current parameters, with their graph
+        (as attributes: ``v``, ``delta``, ``coef``, ``fb``, ``ff``, ``w``, ``log_pi``,
+        ``loss_model``, ``loss_all``, ...). The Monte Carlo samples of z ~ q and a ~ pi_FB come
+        from the generators of the seeds ``rows``, or, given ``draws`` (``{"z": ..., "a": ...}``,
+        each :func:`draw_t`'s), from those draws (then no generator moves)."""
+        cfg, parts, last, n = self.cfg, self.parts, self.last, self.n
+        draws = draws or {}
         # eq. 1: delta = r + gamma V_target(s') - V(s); V(s') = 0 at a terminal state
         with torch.no_grad():
             v_next = self.target_parts.value(s1).masked_fill(terminated[:, None], 0.0)
@@ -849,6 +911,7 @@ class BatchedFFFB(SeedGroup):
 
         # eq. 13: ln pi(a|s,h^a) at the executed (unbounded) action
         branch = last["branch"]
+        a = last["a"]
         log_pi = dist.mixture_log_prob(w_used, dist.log_prob(fb, a), dist.log_prob(ff, a))
         if bool((branch == SUM).any()):
             log_sum = dist.log_prob(fb, last["a_fb"]) + dist.log_prob(ff, last["a_ff"])
@@ -866,16 +929,18 @@ class BatchedFFFB(SeedGroup):
         hs_feat = parts.features(last["hs"])
         q = parts.student_t("encoder", torch.cat([s, hs_feat], dim=-1))
         p = parts.student_t("prior", hs_feat)
-        z = _rsample(q, k, self.gens, rows)  # [N, k, |Z|], z ~ q(z|s,h^s)
+        z = _rsample(q, k, self.gens, rows, draws.get("z"))  # [N, k, |Z|], z ~ q(z|s,h^s)
         kl_z = (dist.log_prob(q, z) - dist.log_prob(p, z)).mean(1, keepdim=True)  # MC KL(q||p)
         z_next = parts.dynamics(z, a_cut.expand(n, k, self.act_size))  # z' = f(z, a)
         nll_obs = -dist.log_prob(parts.student_t("decoder", z_next), s1).mean(1, keepdim=True)
         beta_a = cfg.beta_a if cfg.regularizer else 0.0
         if beta_a:
-            a_s = _rsample(fb, k, self.gens, rows)  # a ~ pi_FB, reparameterised
+            a_s = _rsample(fb, k, self.gens, rows, draws.get("a"))  # a ~ pi_FB, reparameterised
             reg_a = -dist.log_prob(ff, a_s).mean(1, keepdim=True)  # H(pi_FB||pi_FF), MC
+            reg_term = beta_a * w_used.square() * reg_a  # the regularizer's share of L_model
         else:
             reg_a = torch.zeros(n, 1, device=self.device)
+            reg_term = None
         loss_model = model_loss(nll_obs, kl_z, reg_a, w_used, cfg.beta_z, beta_a)
 
         # eq. 24, 31, 32 (the value net is the loss's only user of V(s))
@@ -883,56 +948,18 @@ class BatchedFFFB(SeedGroup):
         loss_value = value_loss_fn(coef, v, delta, cfg.value_loss)
         loss_all = loss_traj + loss_value + tau * loss_model
 
-        due = self.steps_done % DIAGNOSE_EVERY == 0
-        if mask is not None:
-            due &= mask
-        term_grads = None
-        if bool(due.any()):
-            reg_term = beta_a * w_used.square() * reg_a if beta_a else None
-            term_grads = self._term_gradients(log_pi, reg_term, loss_model)
+        return SimpleNamespace(
+            v_next=v_next, values=values, v=v, delta=delta, tau64=tau64, tau=tau, coef=coef,
+            fb_all=fb_all, ff_all=ff_all, fb=fb, ff=ff, w=w, d=d, h_fb=h_fb, h_ff=h_ff,
+            log_pi=log_pi, nll_obs=nll_obs, kl_z=kl_z, reg_a=reg_a, reg_term=reg_term,
+            loss_model=loss_model, loss_traj=loss_traj, loss_value=loss_value, loss_all=loss_all,
+        )  # fmt: skip
 
-        # adaptive eligibility traces: how far did the last update move the outputs at s?
-        div = torch.zeros(n, 1, device=self.device)
-        if cfg.traces:
-            same = self.has_base & (self.base["s"] == s).flatten(1).all(1)
-            if bool(same.any()):
-                base = self.base
-                w_d = w.detach()
-                # a statistic, no gradient: with a graph, the traces' divergence accumulator
-                # (D += div) chained every step's graph to the next, a leak of ~20 kB per
-                # seed-step that no backward ever freed
-                with torch.no_grad():
-                    full = (w_d * dist.kl_approx(fb, dist.student_t(base["fb_df"], base["fb_loc"],
-                                                                     base["fb_scale"]))
-                            + (1.0 - w_d) * dist.kl_approx(ff, dist.student_t(
-                                base["ff_df"], base["ff_loc"], base["ff_scale"]))
-                            + 0.5 * (v.detach() - base["v"]).square())  # fmt: skip
-                div = torch.where(same[:, None], full, 0.0)
-        decay = self._apply_gradient(v, log_pi, loss_model, loss_all, delta, coef, tau64, div)
-        diagnostics = self._diagnostics(fb, ff, coef, tau64, reward, v, v_next, terminated,
-                                        truncated, due, term_grads)  # fmt: skip
-
-        self.optimizer.step()  # td-AmsProp
-        self.target.update()  # t-soft update of V_target
-        self.temperature.update(delta[:, 0])
-        self.base = {"s": s1, "v": values[:, 1:].detach(),
-                     **{f"fb_{k}": getattr(fb_all, k)[:, 1:].detach() for k in
-                        ("df", "loc", "scale")},
-                     **{f"ff_{k}": getattr(ff_all, k)[:, 1:].detach() for k in
-                        ("df", "loc", "scale")}}  # fmt: skip
-        self.has_base.fill_(True)
-        self.has_last.fill_(False)
-        ended = terminated | self._tensor(truncated, bool, n)
-        self.episodes_done += ended.to(torch.int64)  # (waiting seeds are restored by observe)
-        out = torch.cat([t.detach().reshape(n, 1) for t in (
-            w, d, h_fb, h_ff, delta, coef, tau, v, loss_value, loss_model, loss_traj, loss_all,
-            nll_obs, kl_z, reg_a, log_pi, decay.float(), div,
-        )], dim=1).double().cpu().numpy()  # fmt: skip
-        return {**{name: out[:, j] for j, name in enumerate(METRICS)}, **diagnostics}
-
-    def _term_gradients(self, log_pi, reg_term, loss_model) -> dict[str, list]:
+    def _term_gradients(self, f) -> dict[str, list]:
         """Per-parameter gradients (each row its seed's) of ln pi and of the regularizer term on
-        the heads, and of L_model on the heads and the model; the graph is kept for the update."""
+        the heads, and of L_model on the heads and the model, from :meth:`_losses`'s ``f``; the
+        graph is kept for the update."""
+        log_pi, reg_term, loss_model = f.log_pi, f.reg_term, f.loss_model
         heads = [self.params[k] for k in self._groups["fb"] + self._groups["ff"]]
         model = [self.params[k] for k in self._groups["model"]]
 
@@ -1083,12 +1110,13 @@ def draw_t(d, k: int, gens: list[torch.Generator], rows):
     return x, gamma, torch._standard_gamma_grad(0.5 * df.expand(n, k, size), gamma)
 
 
-def _rsample(d, k: int, gens: list[torch.Generator], rows) -> torch.Tensor:
+def _rsample(d, k: int, gens: list[torch.Generator], rows, draws=None) -> torch.Tensor:
     """k reparameterised samples per seed of a [N, 1, D] Student-t -> [N, k, D], from each
-    seed's own draws (:func:`draw_t`), transformed for all seeds at once and differentiable in
-    df, each seed's numbers as drawn alone (:func:`fffb.distributions.standard_t_from`)."""
+    seed's own draws (:func:`draw_t`; or ``draws``, drawn before), transformed for all seeds at
+    once and differentiable in df, each seed's numbers as drawn alone
+    (:func:`fffb.distributions.standard_t_from`)."""
     device = d.loc.device
-    draws = (t.to(device) for t in draw_t(d, k, gens, rows))
+    draws = (t.to(device) for t in (draws or draw_t(d, k, gens, rows)))
     return d.loc + d.scale * dist.standard_t_from(d.df, *draws)
 
 

@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from fffb import FFFBConfig
-from fffb.method import BatchedFFFB
+from fffb.method import DIAGNOSE_EVERY, SAMPLED, BatchedFFFB
 
 LOW, HIGH = np.full(1, -1.0), np.full(1, 1.0)
 #: a second configuration through every other branch of the program
@@ -82,16 +82,21 @@ def test_the_programs_linear_layer_has_the_gradients_of_a_linear_layer(rows):
         torch.testing.assert_close(got, want)
 
 
-def _steps(core, steps, rng_seed=0):
-    """Synthetic observations (the same for every seed of the batch), yielding after each."""
+def _steps(core, steps, rng_seed=0, ends=(), start=0):
+    """Synthetic observations (the same for every seed of the batch), yielding after each;
+    ``ends``: (row, step) pairs at which that row's episode ends (then it starts another);
+    ``start``: go on from that step of the stream (a resumed run)."""
     rng = np.random.default_rng(rng_seed)
     n = core.n
-    obs = np.repeat(rng.normal(size=(1, 5)).astype(np.float32), n, 0)
-    for _ in range(steps):
+    stream = rng.normal(size=(start + steps + 1, 1, 5)).astype(np.float32)
+    obs = np.repeat(stream[start], n, 0)
+    for t in range(start, start + steps):
         action = core.act(obs)
-        nxt = np.repeat(rng.normal(size=(1, 5)).astype(np.float32), n, 0)
-        metrics = core.observe(obs, action, np.ones(n), nxt, np.zeros(n, bool),
-                               np.zeros(n, bool))  # fmt: skip
+        nxt = np.repeat(stream[t + 1], n, 0)
+        ended = np.array([(row, t) in ends for row in range(n)])
+        metrics = core.observe(obs, action, np.ones(n), nxt, ended, np.zeros(n, bool))
+        if ended.any():
+            core.reset(np.flatnonzero(ended))
         obs = nxt
         yield action, metrics
 
@@ -118,21 +123,32 @@ def test_act_keeps_pi_fb_for_the_next_update_while_it_is_valid():
 @pytest.mark.parametrize("overrides", [{}, OTHER], ids=["default", "sum-mse-no-traces"])
 def test_one_compiled_update_equals_the_eager_update(overrides):
     """From the same state, one update through the program and one through the eager code
-    (fused kernels) agree to rounding in every state tensor and every metric."""
+    (fused kernels) agree to rounding in every state tensor (steps 1 and 2), and on a
+    diagnostics step (20) in every diagnostic. The first update (step 0) is the eager code's on
+    both: td-AmsProp's first steps divide each gradient by little more than its own magnitude,
+    so there the rounding of gradients near 0 becomes a difference of the first moment as large
+    as the step itself (and up to 2.9e-3 at step 8 here, above the bound below: the state
+    tensors are compared after the first two compiled updates only)."""
     cfg = FFFBConfig(**overrides)
     compiled = BatchedFFFB(5, LOW, HIGH, [0, 1], cfg, compiled=True)
     eager = BatchedFFFB(5, LOW, HIGH, [0, 1], cfg, fused=True)
-    a, b = _steps(compiled, 3), _steps(eager, 3)
-    for step in range(3):  # step 0 measures the diagnostics: both take the eager code
-        next(a)
-        next(b)
+    a, b = _steps(compiled, 21), _steps(eager, 21)
+    for step in range(21):
+        compiled.compiled = step > 0
+        _, ma = next(a)
+        _, mb = next(b)
         sa, sb = compiled._state_tensors(), eager._state_tensors()
-        for key, value in sb.items():
+        for key, value in sb.items() if step < 3 else ():
             if value.is_floating_point():
                 scale = max(float(value.abs().max()), 1.0)
                 assert float((sa[key] - value).abs().max()) <= 2e-3 * scale, (step, key)
             else:
                 assert torch.equal(sa[key], value), (step, key)
+        for key in SAMPLED[1:]:
+            measured = np.isfinite(mb[key])
+            assert np.array_equal(np.isfinite(ma[key]), measured), (step, key)
+            assert measured.all() == (step % DIAGNOSE_EVERY == 0), (step, key)
+            np.testing.assert_allclose(ma[key], mb[key], rtol=1e-3, atol=1e-6, err_msg=key)
         # the next update from the same state again
         for key, value in sa.items():
             sb[key].copy_(value)
@@ -155,7 +171,7 @@ def test_compiled_run_stays_close_to_the_eager_run_over_300_steps():
 @pytest.mark.compiled
 def test_a_seed_computes_the_same_alone_and_in_any_group():
     """Bit for bit over 45 steps (the diagnostics steps 0, 20 and 40 included): the seed count
-    is dynamic in the program, and a seed alone runs as two identical rows."""
+    is dynamic in the program, and a seed alone runs as two rows."""
 
     def run(seeds):
         core = BatchedFFFB(5, LOW, HIGH, seeds, compiled=True)
@@ -168,3 +184,62 @@ def test_a_seed_computes_the_same_alone_and_in_any_group():
         beside, flat_beside = run(seeds)
         assert np.array_equal(alone, beside)
         assert torch.equal(flat_alone, flat_beside)
+
+
+@pytest.mark.compiled
+def test_a_seed_computes_the_same_beside_a_seed_at_another_step():
+    """A group's seeds need not be at the same step (a sweep resumes each run from its own
+    checkpoint, and episodes end when they end), so one seed's diagnostics step (every
+    DIAGNOSE_EVERY-th of its own) and its episodes' ends fall on the others' ordinary steps:
+    bit for bit over 45 steps beside a seed 7 steps ahead, with episode ends of each at other
+    steps."""
+    ends = {(0, 9), (0, 30)}
+    alone = BatchedFFFB(5, LOW, HIGH, [0], compiled=True)
+    run_alone = list(_steps(alone, 45, ends=ends))
+    ahead = BatchedFFFB(5, LOW, HIGH, [3], compiled=True)
+    for _ in _steps(ahead, 7, rng_seed=1):
+        pass
+    group = BatchedFFFB(5, LOW, HIGH, [0, 3], compiled=True)
+    group.assign([1], ahead)
+    run_group = list(_steps(group, 45, ends=ends | {(1, 16)}))
+    assert group.steps_done.tolist() == [45, 52]
+    assert group.episodes_done.tolist() == [2, 1]
+    for (a1, m1), (a2, m2) in zip(run_alone, run_group, strict=True):
+        assert np.array_equal(a1[0], a2[0])
+        assert m1["loss_all"][0] == m2["loss_all"][0]
+    assert torch.equal(alone.flat[0], group.flat[0])
+
+
+@pytest.mark.compiled
+def test_a_compiled_run_resumed_mid_episode_computes_the_same():
+    """A compiled run saved in the middle of an episode and loaded into a new learner goes on
+    (through a diagnostics step) to the same numbers as the run left alone."""
+    whole = BatchedFFFB(5, LOW, HIGH, [0, 1], compiled=True)
+    first = list(_steps(whole, 30))
+    part = BatchedFFFB(5, LOW, HIGH, [0, 1], compiled=True)
+    for _ in _steps(part, 13):
+        pass
+    resumed = BatchedFFFB(5, LOW, HIGH, [0, 1], compiled=True)
+    resumed.load_state_dict(part.state_dict())
+    for (a1, m1), (a2, m2) in zip(first[13:], _steps(resumed, 17, start=13), strict=True):
+        assert np.array_equal(a1, a2)
+        assert np.array_equal(m1["loss_all"], m2["loss_all"])
+    assert torch.equal(whole.flat, resumed.flat)
+
+
+def test_a_lone_seeds_two_row_storage_changes_no_number():
+    """fffb.compiled._two_row_storage (eager steps: no program runs): a lone seed's learning
+    state moved into row 0 of two-row tensors, with every view of it rebuilt, learns as before,
+    bit for bit, and stays there."""
+    from fffb.compiled import _second_row, _two_row_storage
+
+    plain = BatchedFFFB(5, LOW, HIGH, [4], fused=True)
+    moved = BatchedFFFB(5, LOW, HIGH, [4], fused=True)
+    _two_row_storage(moved)
+    for (a1, m1), (a2, m2) in zip(_steps(plain, 25), _steps(moved, 25), strict=True):
+        assert np.array_equal(a1, a2)
+        assert m1["loss_all"] == m2["loss_all"]
+    one, two = plain.state_dict()["tensors"], moved.state_dict()["tensors"]
+    assert all(torch.equal(one[k], two[k]) for k in one)
+    assert _second_row(moved.flat) is not None and _second_row(moved.optimizer.exp_avg) is not None
+    assert moved.params[moved.param_names[0]].data_ptr() == moved.flat.data_ptr()

@@ -7,7 +7,8 @@ Run: PYTHONPATH=. python tests/benchmarks/learner_speed.py [--pause PID,PID,...]
 Every path is warmed up first (``compiled`` compiles: minutes on a fresh machine, and again for
 each new seed count), then each is timed twice, interleaved; a row is the better of its two
 means (the mean counts the steps that measure the diagnostics, every
-``fffb.method.DIAGNOSE_EVERY``-th, which take the eager code). ``--pause`` stops the process
+``fffb.method.DIAGNOSE_EVERY``-th, where the eager code measures the loss terms' gradients
+besides the update). ``--pause`` stops the process
 groups of the given processes (SIGSTOP) while timing and resumes them (SIGCONT) after, e.g. a
 training run beside (its pid: its worker processes are in its group).
 ``--device cuda`` times the learner on that device instead (eager and fused at N = 1, 8, 30;
