@@ -103,3 +103,22 @@ def test_the_ablation_tables_grafted_runs_train_their_own_episodes_as_stage_2_di
                         for d in (run, source))  # fmt: skip
         assert len(mine) == len(theirs) > graft["episode"]
         pd.testing.assert_frame_equal(mine, theirs)
+
+
+def test_the_readmes_stage_2_rates_are_the_studys():
+    """The success rates the README quotes for stage 2's default and `fffb-traces-off` (each
+    "k of n ... (p% [low, high])", both rules) are the study's table's."""
+    import re
+
+    from reports import sensitivity
+
+    table = sensitivity.long_table(docs.ROOT / "reference-results" / "sensitivity-cartpole-avx2")
+    readme = " ".join((docs.ROOT / "README.md").read_text().split())
+    quoted = [r for r in table.itertuples() if r.method in ("fffb", "fffb-traces-off")]
+    assert len(quoted) == 2
+    for r in quoted:
+        for k, low, high in ((r.successes, r.success_low, r.success_high),
+                             (r.not_obvious, r.not_obvious_low, r.not_obvious_high)):  # fmt: skip
+            rate = f"({k / r.runs:.0%} [{low:.0%}, {high:.0%}]"
+            pattern = re.escape(f"{k} of {r.runs} ") + r"[^()]{0,60}" + re.escape(rate)
+            assert re.search(pattern, readme), (r.method, k, rate)
