@@ -14,8 +14,10 @@ which are batched matrix products (:class:`_Linear`). Measured: README, "How lon
 here".
 
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
-single-seed run's order), and the draws of the update itself (z ~ q and a ~ pi_FB), made from each
-seed's generator before the program runs with the degrees of freedom the eager code would use;
+single-seed run's order; its heads pi_FB and pi_FF, and q for the update's draws, come from a
+second, small compiled program, :func:`heads`), and the draws of the update itself (z ~ q and
+a ~ pi_FB), made from each seed's generator before the program runs with the degrees of freedom
+the eager code would use;
 the program re-expresses them through its own heads (the Gamma draw's
 implicit-reparameterisation gradient, :func:`fffb.distributions.standard_t_from`). On a seed's
 diagnostics step (every :data:`fffb.method.DIAGNOSE_EVERY`-th of its own) the eager code also
@@ -333,6 +335,52 @@ def _program(core):
     return _PROGRAMS[key]
 
 
+def _heads(core, flat: torch.Tensor, inp: dict) -> dict:
+    """pi_FB at s, pi_FF at the action reservoir's features and q at s and the observation
+    reservoir's, at the parameters ``flat`` (what ``act`` and the update's draws need)."""
+    h = _Heads(core, _split(flat, core))
+    s = inp["s"]
+    dists = {"fb": h.student_t("fb", s), "ff": h.student_t("ff", inp["ha_feat"]),
+             "q": h.student_t("encoder", torch.cat([s, inp["hs_feat"]], dim=-1))}  # fmt: skip
+    return {f"{name}_{key}": getattr(d, key) for name, d in dists.items()
+            for key in ("df", "loc", "scale")}  # fmt: skip
+
+
+_HEADS: dict[tuple, object] = {}
+
+
+def heads(core, s: torch.Tensor, ha_feat: torch.Tensor, hs_feat: torch.Tensor) -> tuple:
+    """(pi_FB at s, pi_FF at ``ha_feat``, q at s and ``hs_feat``) of every seed, computed by a
+    small compiled program of the heads (:func:`_heads`; one per configuration, as
+    :func:`_program`, with the seed count dynamic and a lone seed as two rows, so a seed's
+    numbers do not depend on its batch)."""
+    key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
+    if key not in _HEADS:
+        heap.keep_freed_memory()
+
+        def program(flat: torch.Tensor, inp: dict) -> dict:
+            return _heads(core, flat, inp)
+
+        # scalar code: vectorised, inductor ran the heads' elementwise functions (softplus) over
+        # the seed dimension in vector lanes at 8 seeds and in scalar code at 1-3, whose exp and
+        # log round differently, so a seed's numbers depended on its group's size
+        _HEADS[key] = torch.compile(program, fullgraph=True, options={"cpp.simdlen": 1})
+    inp = {"s": s, "ha_feat": ha_feat, "hs_feat": hs_feat}
+    with torch.no_grad():
+        if core.n == 1:
+            _two_row_storage(core)
+            flat = _second_row(core.flat)
+            inp = {k: v.expand(2, *v.shape[1:]).clone() for k, v in inp.items()}
+        else:
+            flat = core.flat
+        _mark_dynamic((flat, inp))
+        out = _HEADS[key](flat, inp)
+    if core.n == 1:
+        out = {k: v[:1] for k, v in out.items()}
+    return tuple(dist.student_t(*(out[f"{name}_{key}"] for key in ("df", "loc", "scale")))
+                 for name in ("fb", "ff", "q"))  # fmt: skip
+
+
 class CompiledStep:
     """``BatchedFFFB._observe`` through the compiled program (see the module docstring): builds
     the program's inputs from the core's state, runs it, and finishes the step as the eager
@@ -362,8 +410,7 @@ class CompiledStep:
         parts = core.parts
         with torch.no_grad():
             hs_feat = parts.features(last["hs"])
-            q = parts.student_t("encoder", torch.cat([s, hs_feat], dim=-1))
-            z_draws = draw_t(q, cfg.mc_samples, core.gens, rows)
+            z_draws = draw_t(core.q_at(s, last["hs"]), cfg.mc_samples, core.gens, rows)
             inp = {"s": s, "s1": s1, "reward": reward, "terminated": terminated,
                    "tau": tau64.float()[:, None], "tau64": tau64, "a": last["a"],
                    "branch": last["branch"], "y_fb": last["y_fb"], "y_ff": last["y_ff"],

@@ -726,9 +726,7 @@ class BatchedFFFB(SeedGroup):
         rows = range(self.n) if mask is None else mask.nonzero().flatten().tolist()
         parts, n, shape = self.parts, self.n, (self.n, 1, self.act_size)
         s = self._obs(obs)
-        fb = parts.student_t("fb", s)
-        self.acted = (self.flat, self.flat._version, s, fb)  # for fb_at
-        ff = parts.student_t("ff", parts.features(self.ha))
+        fb, ff = self._act_heads(s)
         w = self._ratio(fb, ff)[0]  # [N, 1]
         self.last_w = w[:, 0].detach()  # for a viewer (fffb render); nothing learnt reads it
         mixture = mode in COMPOSED and self.cfg.composition != "sum"
@@ -793,15 +791,52 @@ class BatchedFFFB(SeedGroup):
             take = self.held == 1
         return take
 
+    def _act_heads(self, s: torch.Tensor):
+        """pi_FB at ``s`` and pi_FF at h^a for act; with ``compiled``, through the compiled heads
+        (:func:`fffb.compiled.heads`), which also give q at s and h^s for the next update's
+        draws. Kept with the parameters and inputs they were computed at, for :meth:`fb_at`
+        and :meth:`q_at`."""
+        parts = self.parts
+        ha_feat = parts.features(self.ha)
+        if self.compiled:
+            from fffb.compiled import heads
+
+            fb, ff, q = heads(self, s, ha_feat, parts.features(self.hs))
+        else:
+            fb, ff, q = parts.student_t("fb", s), parts.student_t("ff", ha_feat), None
+        self.acted = (self.flat, self.flat._version, s, self.hs, fb, q)
+        return fb, ff
+
+    def _acted_holds(self, s: torch.Tensor, hs: torch.Tensor | None = None) -> bool:
+        """Whether the last act's heads hold for observations ``s`` (and h^s ``hs``): the same
+        parameters (the same flat buffer at the same version) and the same inputs."""
+        flat, version, s_acted, hs_acted = getattr(self, "acted", (None,) * 6)[:4]
+        return (flat is self.flat and version == flat._version and torch.equal(s_acted, s)
+                and (hs is None or torch.equal(hs_acted, hs)))  # fmt: skip
+
     def fb_at(self, s: torch.Tensor):
-        """pi_FB at the observations ``s`` [N, 1, obs]: the last act's, while the parameters
-        are the ones it used (the same flat buffer at the same version) and ``s`` is its
-        observation, else a forward of the head (the same numbers either way). The compiled
-        update needs it before its program runs, for the regulariser's draws."""
-        flat, version, s_acted, fb = getattr(self, "acted", (None,) * 4)
-        if flat is self.flat and version == flat._version and torch.equal(s_acted, s):
-            return fb
+        """pi_FB at the observations ``s`` [N, 1, obs]: the last act's while it holds
+        (:meth:`_acted_holds`), else a forward of the head (the same numbers either way: with
+        ``compiled``, through the same compiled heads). The compiled update needs it before its
+        program runs, for the regulariser's draws."""
+        if self._acted_holds(s):
+            return self.acted[4]
+        if self.compiled:
+            from fffb.compiled import heads
+
+            parts = self.parts
+            return heads(self, s, parts.features(self.ha), parts.features(self.hs))[0]
         return self.parts.student_t("fb", s)
+
+    def q_at(self, s: torch.Tensor, hs: torch.Tensor):
+        """q(z | s, h^s) through the compiled heads (``compiled`` only): the last act's while it
+        holds, else computed (the same numbers either way)."""
+        if self._acted_holds(s, hs):
+            return self.acted[5]
+        from fffb.compiled import heads
+
+        parts = self.parts
+        return heads(self, s, parts.features(self.ha), parts.features(hs))[2]
 
     def _ratio(self, fb, ff):
         """w (eq. 28; clamped by ``w_clip``, held at 1 during ``fb_first_episodes``), d, H_FB,

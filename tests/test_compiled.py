@@ -111,7 +111,7 @@ def test_act_keeps_pi_fb_for_the_next_update_while_it_is_valid():
     core.act(obs)
     s = torch.zeros(2, 1, 5)
     kept, fresh = core.fb_at(s), core.parts.student_t("fb", s)
-    assert kept is core.acted[3]  # act's own
+    assert kept is core.acted[4]  # act's own
     for key in ("df", "loc", "scale"):
         assert torch.equal(getattr(kept, key), getattr(fresh, key))
     assert core.fb_at(s + 1.0) is not kept  # another observation: a fresh forward
@@ -180,7 +180,7 @@ def test_a_seed_computes_the_same_alone_and_in_any_group():
         return np.array(out), core.flat[row].clone()
 
     alone, flat_alone = run([0])
-    for seeds in ([2, 0, 1], [0, 3, 4, 5, 6, 7, 8, 9]):
+    for seeds in ([2, 0, 1], [0, 3, 4, 5, 6, 7, 8, 9], [5, 6, 7, 8, 9, 10, 11, 12, 0, 1, 2]):
         beside, flat_beside = run(seeds)
         assert np.array_equal(alone, beside)
         assert torch.equal(flat_alone, flat_beside)
@@ -208,6 +208,28 @@ def test_a_seed_computes_the_same_beside_a_seed_at_another_step():
         assert np.array_equal(a1[0], a2[0])
         assert m1["loss_all"][0] == m2["loss_all"][0]
     assert torch.equal(alone.flat[0], group.flat[0])
+
+
+@pytest.mark.compiled
+def test_the_compiled_heads_are_the_same_kept_from_act_or_computed_again():
+    """act's heads (fffb.compiled.heads) serve the update's draws while they hold; computed
+    again, whatever the other heads' inputs, they are the same numbers, alone and in a group."""
+    from fffb.compiled import heads
+
+    for seeds in ([0], [0, 1]):
+        core = BatchedFFFB(5, LOW, HIGH, seeds, compiled=True)
+        for _ in _steps(core, 3):
+            pass
+        obs = np.ones((core.n, 5), np.float32)
+        core.act(obs)
+        s, hs = torch.ones(core.n, 1, 5), core.last["hs"]
+        fb, q = core.fb_at(s), core.q_at(s, hs)
+        assert fb is core.acted[4] and q is core.acted[5]
+        parts = core.parts
+        again = heads(core, s, torch.zeros_like(parts.features(core.ha)), parts.features(hs))
+        for kept, fresh in ((fb, again[0]), (q, again[2])):
+            for key in ("df", "loc", "scale"):
+                assert torch.equal(getattr(kept, key), getattr(fresh, key))
 
 
 @pytest.mark.compiled
