@@ -319,26 +319,31 @@ def _update(core, st: dict, inp: dict) -> dict:
 _PROGRAMS: dict[tuple, object] = {}
 
 
-def _program(core):
-    """The compiled :func:`_update` for ``core``'s configuration and sizes. :func:`_update` reads
-    only constants of the core (configuration, layout, the t-soft and optimizer constants), all
-    fixed by these, so every core of the same key shares one program (and its compiled code:
-    a group that splits or shrinks does not compile again)."""
+def _compiled(cache: dict, core, fn, **options):
+    """``fn(core, st, inp)`` compiled for ``core``'s configuration and sizes, kept in ``cache``.
+    ``fn`` reads only constants of the core (configuration, layout, the t-soft and optimizer
+    constants), all fixed by these, so every core of the same key shares one program (and its
+    compiled code: a group that splits or shrinks does not compile again)."""
     key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
-    if key not in _PROGRAMS:
+    if key not in cache:
         heap.keep_freed_memory()  # its temporaries are allocated at every call (fffb.heap)
 
         def program(st: dict, inp: dict) -> dict:
-            return _update(core, st, inp)
+            return fn(core, st, inp)
 
-        _PROGRAMS[key] = torch.compile(program, fullgraph=True)
-    return _PROGRAMS[key]
+        cache[key] = torch.compile(program, fullgraph=True, **options)
+    return cache[key]
 
 
-def _heads(core, flat: torch.Tensor, inp: dict) -> dict:
+def _program(core):
+    """The compiled :func:`_update` for ``core`` (:func:`_compiled`)."""
+    return _compiled(_PROGRAMS, core, _update)
+
+
+def _heads(core, st: dict, inp: dict) -> dict:
     """pi_FB at s, pi_FF at the action reservoir's features and q at s and the observation
-    reservoir's, at the parameters ``flat`` (what ``act`` and the update's draws need)."""
-    h = _Heads(core, _split(flat, core))
+    reservoir's, at the parameters ``st["flat"]`` (what ``act`` and the update's draws need)."""
+    h = _Heads(core, _split(st["flat"], core))
     s = inp["s"]
     dists = {"fb": h.student_t("fb", s), "ff": h.student_t("ff", inp["ha_feat"]),
              "q": h.student_t("encoder", torch.cat([s, inp["hs_feat"]], dim=-1))}  # fmt: skip
@@ -351,32 +356,17 @@ _HEADS: dict[tuple, object] = {}
 
 def heads(core, s: torch.Tensor, ha_feat: torch.Tensor, hs_feat: torch.Tensor) -> tuple:
     """(pi_FB at s, pi_FF at ``ha_feat``, q at s and ``hs_feat``) of every seed, computed by a
-    small compiled program of the heads (:func:`_heads`; one per configuration, as
-    :func:`_program`, with the seed count dynamic and a lone seed as two rows, so a seed's
-    numbers do not depend on its batch)."""
-    key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
-    if key not in _HEADS:
-        heap.keep_freed_memory()
-
-        def program(flat: torch.Tensor, inp: dict) -> dict:
-            return _heads(core, flat, inp)
-
-        # scalar code: vectorised, inductor ran the heads' elementwise functions (softplus) over
-        # the seed dimension in vector lanes at 8 seeds and in scalar code at 1-3, whose exp and
-        # log round differently, so a seed's numbers depended on its group's size
-        _HEADS[key] = torch.compile(program, fullgraph=True, options={"cpp.simdlen": 1})
-    inp = {"s": s, "ha_feat": ha_feat, "hs_feat": hs_feat}
+    small compiled program of the heads (:func:`_heads`, :func:`_compiled`; run as
+    :func:`_run` runs the update, a lone seed as two rows, so a seed's numbers do not depend
+    on its batch)."""
+    # scalar code: vectorised, inductor ran the heads' elementwise functions (softplus) over the
+    # seed dimension in vector lanes at 8 seeds and in scalar code at 1-3, whose exp and log
+    # round differently, so a seed's numbers depended on its group's size
+    program = _compiled(_HEADS, core, _heads, options={"cpp.simdlen": 1})
     with torch.no_grad():
-        if core.n == 1:
+        if core.n == 1 and _second_row(core.flat) is None:
             _two_row_storage(core)
-            flat = _second_row(core.flat)
-            inp = {k: v.expand(2, *v.shape[1:]).clone() for k, v in inp.items()}
-        else:
-            flat = core.flat
-        _mark_dynamic((flat, inp))
-        out = _HEADS[key](flat, inp)
-    if core.n == 1:
-        out = {k: v[:1] for k, v in out.items()}
+        out = _run(program, {"flat": core.flat}, {"s": s, "ha_feat": ha_feat, "hs_feat": hs_feat})
     return tuple(dist.student_t(*(out[f"{name}_{key}"] for key in ("df", "loc", "scale")))
                  for name in ("fb", "ff", "q"))  # fmt: skip
 

@@ -793,19 +793,24 @@ class BatchedFFFB(SeedGroup):
 
     def _act_heads(self, s: torch.Tensor):
         """pi_FB at ``s`` and pi_FF at h^a for act; with ``compiled``, through the compiled heads
-        (:func:`fffb.compiled.heads`), which also give q at s and h^s for the next update's
-        draws. Kept with the parameters and inputs they were computed at, for :meth:`fb_at`
-        and :meth:`q_at`."""
-        parts = self.parts
-        ha_feat = parts.features(self.ha)
+        (:meth:`_compiled_heads`), which also give q at s and h^s for the next update's draws.
+        Kept with the parameters and inputs they were computed at, for :meth:`fb_at` and
+        :meth:`q_at`."""
         if self.compiled:
-            from fffb.compiled import heads
-
-            fb, ff, q = heads(self, s, ha_feat, parts.features(self.hs))
+            fb, ff, q = self._compiled_heads(s, self.hs)
         else:
-            fb, ff, q = parts.student_t("fb", s), parts.student_t("ff", ha_feat), None
+            parts, q = self.parts, None
+            fb, ff = parts.student_t("fb", s), parts.student_t("ff", parts.features(self.ha))
         self.acted = (self.flat, self.flat._version, s, self.hs, fb, q)
         return fb, ff
+
+    def _compiled_heads(self, s: torch.Tensor, hs: torch.Tensor) -> tuple:
+        """(pi_FB at ``s``, pi_FF at h^a, q at ``s`` and ``hs``) from the compiled heads
+        (:func:`fffb.compiled.heads`)."""
+        from fffb.compiled import heads
+
+        parts = self.parts
+        return heads(self, s, parts.features(self.ha), parts.features(hs))
 
     def _acted_holds(self, s: torch.Tensor, hs: torch.Tensor | None = None) -> bool:
         """Whether the last act's heads hold for observations ``s`` (and h^s ``hs``): the same
@@ -822,10 +827,7 @@ class BatchedFFFB(SeedGroup):
         if self._acted_holds(s):
             return self.acted[4]
         if self.compiled:
-            from fffb.compiled import heads
-
-            parts = self.parts
-            return heads(self, s, parts.features(self.ha), parts.features(self.hs))[0]
+            return self._compiled_heads(s, self.hs)[0]
         return self.parts.student_t("fb", s)
 
     def q_at(self, s: torch.Tensor, hs: torch.Tensor):
@@ -833,10 +835,7 @@ class BatchedFFFB(SeedGroup):
         holds, else computed (the same numbers either way)."""
         if self._acted_holds(s, hs):
             return self.acted[5]
-        from fffb.compiled import heads
-
-        parts = self.parts
-        return heads(self, s, parts.features(self.ha), parts.features(hs))[2]
+        return self._compiled_heads(s, hs)[2]
 
     def _ratio(self, fb, ff):
         """w (eq. 28; clamped by ``w_clip``, held at 1 during ``fb_first_episodes``), d, H_FB,
@@ -972,10 +971,8 @@ class BatchedFFFB(SeedGroup):
         if beta_a:
             a_s = _rsample(fb, k, self.gens, rows, draws.get("a"))  # a ~ pi_FB, reparameterised
             reg_a = -dist.log_prob(ff, a_s).mean(1, keepdim=True)  # H(pi_FB||pi_FF), MC
-            reg_term = beta_a * w_used.square() * reg_a  # the regularizer's share of L_model
         else:
             reg_a = torch.zeros(n, 1, device=self.device)
-            reg_term = None
         loss_model = model_loss(nll_obs, kl_z, reg_a, w_used, cfg.beta_z, beta_a)
 
         # eq. 24, 31, 32 (the value net is the loss's only user of V(s))
@@ -986,7 +983,7 @@ class BatchedFFFB(SeedGroup):
         return SimpleNamespace(
             v_next=v_next, values=values, v=v, delta=delta, tau64=tau64, tau=tau, coef=coef,
             fb_all=fb_all, ff_all=ff_all, fb=fb, ff=ff, w=w, d=d, h_fb=h_fb, h_ff=h_ff,
-            log_pi=log_pi, nll_obs=nll_obs, kl_z=kl_z, reg_a=reg_a, reg_term=reg_term,
+            w_used=w_used, log_pi=log_pi, nll_obs=nll_obs, kl_z=kl_z, reg_a=reg_a, beta_a=beta_a,
             loss_model=loss_model, loss_traj=loss_traj, loss_value=loss_value, loss_all=loss_all,
         )  # fmt: skip
 
@@ -994,7 +991,7 @@ class BatchedFFFB(SeedGroup):
         """Per-parameter gradients (each row its seed's) of ln pi and of the regularizer term on
         the heads, and of L_model on the heads and the model, from :meth:`_losses`'s ``f``; the
         graph is kept for the update."""
-        log_pi, reg_term, loss_model = f.log_pi, f.reg_term, f.loss_model
+        log_pi, loss_model = f.log_pi, f.loss_model
         heads = [self.params[k] for k in self._groups["fb"] + self._groups["ff"]]
         model = [self.params[k] for k in self._groups["model"]]
 
@@ -1002,7 +999,10 @@ class BatchedFFFB(SeedGroup):
             return list(torch.autograd.grad(y.sum(), xs, retain_graph=True, allow_unused=True))
 
         out = {"pg": grad(log_pi, heads), "model": grad(loss_model, heads + model)}
-        out["reg"] = grad(reg_term, heads) if reg_term is not None else [None] * len(heads)
+        if f.beta_a:  # the regularizer's share of L_model
+            out["reg"] = grad(f.beta_a * f.w_used.square() * f.reg_a, heads)
+        else:
+            out["reg"] = [None] * len(heads)
         return out
 
     def _diagnostics(self, fb, ff, coef, tau, reward, v, v_next, terminated, truncated, due,
