@@ -331,6 +331,11 @@ def _compiled(cache: dict, core, fn, **options):
         def program(st: dict, inp: dict) -> dict:
             return fn(core, st, inp)
 
+        # a code object of its own: dynamo keeps the compiled entries of every function of one
+        # code object together, at most torch._dynamo.config.recompile_limit (8) of them, and
+        # with fullgraph the next fails; here each program's entry is alone on its code object,
+        # so a process can compile any number of configurations (and its profile names it)
+        program.__code__ = program.__code__.replace(co_name=f"{fn.__name__}_{len(cache)}")
         cache[key] = torch.compile(program, fullgraph=True, **options)
     return cache[key]
 

@@ -265,3 +265,26 @@ def test_a_lone_seeds_two_row_storage_changes_no_number():
     assert all(torch.equal(one[k], two[k]) for k in one)
     assert _second_row(moved.flat) is not None and _second_row(moved.optimizer.exp_avg) is not None
     assert moved.params[moved.param_names[0]].data_ptr() == moved.flat.data_ptr()
+
+
+def test_a_process_compiles_more_configurations_than_dynamos_recompile_limit():
+    """Every configuration's program has a code object of its own (``fffb.compiled._compiled``):
+    dynamo keeps the entries of one code object together, at most ``recompile_limit`` of them,
+    and with ``fullgraph`` the next one fails. A small function for the program, so it runs
+    without --compiled."""
+    from types import SimpleNamespace
+
+    from fffb.compiled import _compiled
+
+    def scaled(core, st, inp):  # a constant of the configuration (a str: dynamo specialises it)
+        return {"y": inp["x"] * float(core.cfg.scale) + st["b"]}
+
+    cache = {}
+    x, b = torch.arange(3.0), torch.ones(3)
+    for i in range(torch._dynamo.config.recompile_limit + 2):
+        cfg = SimpleNamespace(scale=str(i), to_dict=lambda i=i: {"scale": str(i)})
+        core = SimpleNamespace(cfg=cfg, obs_size=5, act_size=1)
+        program = _compiled(cache, core, scaled)
+        assert _compiled(cache, core, scaled) is program  # one program per configuration
+        torch.testing.assert_close(program({"b": b}, {"x": x})["y"], x * i + b)
+    assert len(cache) == torch._dynamo.config.recompile_limit + 2
