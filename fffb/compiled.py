@@ -319,12 +319,22 @@ def _update(core, st: dict, inp: dict) -> dict:
 _PROGRAMS: dict[tuple, object] = {}
 
 
+def _key(core) -> tuple:
+    """The configuration and sizes a program of ``core`` is compiled for, worked out once per
+    core and configuration (the configuration's JSON took ~0.5 ms, twice a step)."""
+    known = core.__dict__.get("_program_key")
+    if known is None or known[0] is not core.cfg:
+        key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
+        known = core._program_key = (core.cfg, key)
+    return known[1]
+
+
 def _compiled(cache: dict, core, fn, **options):
     """``fn(core, st, inp)`` compiled for ``core``'s configuration and sizes, kept in ``cache``.
     ``fn`` reads only constants of the core (configuration, layout, the t-soft and optimizer
     constants), all fixed by these, so every core of the same key shares one program (and its
     compiled code: a group that splits or shrinks does not compile again)."""
-    key = (json.dumps(core.cfg.to_dict(), sort_keys=True), core.obs_size, core.act_size)
+    key = _key(core)
     if key not in cache:
         heap.keep_freed_memory()  # its temporaries are allocated at every call (fffb.heap)
 
@@ -455,10 +465,32 @@ class CompiledStep:
         return {**{name: table[:, j] for j, name in enumerate(METRICS)}, **diagnostics}
 
 
-def _mark_dynamic(tree) -> None:
-    for t in torch.utils._pytree.tree_leaves(tree):
-        if isinstance(t, torch.Tensor) and t.dim() >= 1:
+def _tensors(tree):
+    """The tensors of a program's argument ``tree`` (dicts, tuples and lists of tensors and
+    other values: a direct walk, a fraction of pytree's cost)."""
+    for v in tree.values() if isinstance(tree, dict) else tree:
+        if isinstance(v, dict | tuple | list):
+            yield from _tensors(v)
+        elif isinstance(v, torch.Tensor):
+            yield v
+
+
+def _mark_dynamic(*trees) -> None:
+    for t in _tensors(trees):
+        if t.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(t, 0)
+
+
+def _padded(v):
+    """``v`` (a tensor, or dicts, tuples and lists of them) with each one-row tensor repeated
+    as two rows (copies)."""
+    if isinstance(v, dict):
+        return {k: _padded(x) for k, x in v.items()}
+    if isinstance(v, tuple | list):
+        return type(v)(_padded(x) for x in v)
+    if isinstance(v, torch.Tensor) and v.dim() >= 1 and v.shape[0] == 1:
+        return v.expand(2, *v.shape[1:]).clone()
+    return v
 
 
 def _second_row(t: torch.Tensor) -> torch.Tensor | None:
@@ -492,18 +524,12 @@ def _run(program, st: dict, inp: dict) -> dict:
     takes: :func:`fffb.fused._two_rows`), its state those of :func:`_two_row_storage`, its
     inputs the seed's repeated."""
     if next(iter(st.values())).shape[0] != 1:
-        _mark_dynamic((st, inp))
+        _mark_dynamic(st, inp)
         return program(st, inp)
-
-    def pad(t):
-        if isinstance(t, torch.Tensor) and t.dim() >= 1 and t.shape[0] == 1:
-            return t.expand(2, *t.shape[1:]).clone()
-        return t
-
     st2 = {k: _second_row(v) for k, v in st.items()}
     if any(v is None for v in st2.values()):
         raise RuntimeError("a lone seed's state must be in two-row storage (_two_row_storage)")
-    inp2 = torch.utils._pytree.tree_map(pad, inp)
-    _mark_dynamic((st2, inp2))
+    inp2 = _padded(inp)
+    _mark_dynamic(st2, inp2)
     out = program(st2, inp2)
     return {k: v[:1] for k, v in out.items()}
