@@ -329,11 +329,17 @@ def _key(core) -> tuple:
     return known[1]
 
 
-def _compiled(cache: dict, core, fn, **options):
-    """``fn(core, st, inp)`` compiled for ``core``'s configuration and sizes, kept in ``cache``.
-    ``fn`` reads only constants of the core (configuration, layout, the t-soft and optimizer
-    constants), all fixed by these, so every core of the same key shares one program (and its
-    compiled code: a group that splits or shrinks does not compile again)."""
+def _compiled(cache: dict, core, fn, options: dict | None = None):
+    """``fn(core, st, inp)`` compiled for ``core``'s configuration and sizes, kept in ``cache``,
+    with inductor's ``options`` and its C++ wrapper. ``fn`` reads only constants of the core
+    (configuration, layout, the t-soft and optimizer constants), all fixed by these, so every
+    core of the same key shares one program (and its compiled code: a group that splits or
+    shrinks does not compile again).
+
+    The C++ wrapper: the kernels are the same, but the code that allocates the program's
+    temporaries, makes its views of the flat buffers and calls its kernels is C++ instead of
+    Python (at one seed it was ~1.9 ms of a step's host work under cProfile; README, "How long
+    it takes here")."""
     key = _key(core)
     if key not in cache:
         heap.keep_freed_memory()  # its temporaries are allocated at every call (fffb.heap)
@@ -346,7 +352,9 @@ def _compiled(cache: dict, core, fn, **options):
         # with fullgraph the next fails; here each program's entry is alone on its code object,
         # so a process can compile any number of configurations (and its profile names it)
         program.__code__ = program.__code__.replace(co_name=f"{fn.__name__}_{len(cache)}")
-        cache[key] = torch.compile(program, fullgraph=True, **options)
+        cache[key] = torch.compile(
+            program, fullgraph=True, options={"cpp_wrapper": True, **(options or {})}
+        )
     return cache[key]
 
 
@@ -377,7 +385,7 @@ def heads(core, s: torch.Tensor, ha_feat: torch.Tensor, hs_feat: torch.Tensor) -
     # scalar code: vectorised, inductor ran the heads' elementwise functions (softplus) over the
     # seed dimension in vector lanes at 8 seeds and in scalar code at 1-3, whose exp and log
     # round differently, so a seed's numbers depended on its group's size
-    program = _compiled(_HEADS, core, _heads, options={"cpp.simdlen": 1})
+    program = _compiled(_HEADS, core, _heads, {"cpp.simdlen": 1})
     with torch.no_grad():
         if core.n == 1 and _second_row(core.flat) is None:
             _two_row_storage(core)
