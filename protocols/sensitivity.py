@@ -17,6 +17,9 @@ The variants, and the lead of the fidelity study (``docs/fidelity.md``) each one
 - ``fffb-dof5``: Student-t dof fixed at 5 (not learned): heavy tails (dof -> 2) ruled out.
 - ``fffb-soft-target``: the plain soft target update, tau 0.01 (``target_nu`` = inf): t-soft at
   tau 0.5 is close to no target network.
+- ``fffb-target-tau-0.1``: the t-soft target update at tau 0.1 (nu as Table 1): the same lead with
+  a target five times slower than the default's, where the plain soft update at 0.01 does not
+  learn cart-pole in 300 episodes.
 - ``fffb-tau-0.1``: optimality temperature tau 0.1: the exponential of eq. 24 no longer inert
   (with (1 - gamma)-scaled rewards, tau 1 makes c(delta) ~ delta).
 - ``fffb-traces-off-tau-0.1``: both (stage 2's combination of the two leads that stage 1 left
@@ -45,6 +48,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
         "study: plain soft target update, tau 0.01",
         {"target_tau": 0.01, "target_nu": math.inf},
     ),
+    "fffb-target-tau-0.1": ("study: t-soft target update at tau 0.1", {"target_tau": 0.1}),
     "fffb-tau-0.1": ("study: optimality temperature tau = 0.1", {"tau": 0.1}),
     "fffb-traces-off-tau-0.1": (
         "study: no eligibility traces and tau = 0.1",
