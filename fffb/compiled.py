@@ -4,14 +4,15 @@ compiled`` or ``FFFB_KERNELS=compiled`` for runs).
 :meth:`fffb.method.BatchedFFFB.observe` (eager, or with :mod:`fffb.fused`'s two kernels) runs the
 update as a few thousand separate ATen operations per step: the forward of every part, two
 ``autograd.grad`` calls, a copy of each gradient tensor into a flat buffer, the traces, td-AmsProp
-and the t-soft target. Here the same computation, from the TD error to the target update, is one
-function compiled by ``torch.compile`` (inductor's C++ backend): the two gradients come from
-``torch.func.vjp`` of the losses with respect to each parameter tensor (views of the flat buffer
-[N, P]), are gathered into flat rows and consumed by the trace and optimizer arithmetic in the
-same program, and the small products of batch-1 inputs are broadcast multiplies and reductions the
-compiler fuses with their neighbours (BLAS is slow at 1-2 rows), except the weights' gradients,
-which are batched matrix products (:class:`_Linear`). Measured: README, "How long it takes
-here".
+and the t-soft target. Here the same computation is two pieces: from the TD error to the two
+gradients and each seed's coefficients, one function compiled by ``torch.compile`` (inductor's
+C++ backend), where the gradients come from ``torch.func.vjp`` of the losses with respect to each
+parameter tensor (views of the flat buffer [N, P]) and the small products of batch-1 inputs are
+broadcast multiplies and reductions the compiler fuses with their neighbours (BLAS is slow at 1-2
+rows), except the weights' gradients, which are batched matrix products (:class:`_Linear`); then
+the element-wise tail (the traces, the step's gradient, td-AmsProp and the t-soft target), one
+C function (:mod:`fffb.tail`) that reads each gradient tensor where the program wrote it and
+makes one pass per seed and tensor. Measured: README, "How long it takes here".
 
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
 single-seed run's order; its heads pi_FB and pi_FF, and q for the update's draws, come from a
@@ -40,12 +41,11 @@ their memory back to the kernel between steps (a process that compiles it sets t
 from __future__ import annotations
 
 import json
-import math
 
 import torch
 
 from fffb import distributions as dist
-from fffb import heap, invariant
+from fffb import heap, invariant, tail
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
 from fffb.method import DIAGNOSE_EVERY, BatchedParts, column, draw_t
@@ -123,21 +123,11 @@ def _split(flat: torch.Tensor, core) -> dict[str, torch.Tensor]:
     return views
 
 
-def _cat(grads, views) -> torch.Tensor:
-    """Per-tensor gradients (None: unused, zero) -> one flat [N, P] row per seed."""
+def _rows(grads, views) -> tuple[torch.Tensor, ...]:
+    """Per-tensor gradients (None: unused, zero) -> each as [N, numel], one row per seed."""
     n = next(iter(views.values())).shape[0]
-    return torch.cat([torch.zeros_like(v).reshape(n, -1) if g is None else g.reshape(n, -1)
-                      for g, v in zip(grads, views.values(), strict=True)], dim=1)  # fmt: skip
-
-
-def _segment_sums(x: torch.Tensor, numels) -> torch.Tensor:
-    """[N, P] -> [N, K]: each tensor's sum, per row."""
-    return torch.stack([t.sum(dim=1) for t in torch.split(x, numels, dim=1)], dim=1)
-
-
-def _expand(v: torch.Tensor, numels) -> torch.Tensor:
-    """[N, K] -> [N, P]: each tensor's value over its elements."""
-    return torch.cat([v[:, k : k + 1].expand(-1, m) for k, m in enumerate(numels)], dim=1)
+    return tuple(torch.zeros_like(v).reshape(n, -1) if g is None else g.reshape(n, -1)
+                 for g, v in zip(grads, views.values(), strict=True))  # fmt: skip
 
 
 def _update(core, st: dict, inp: dict) -> dict:
@@ -212,8 +202,8 @@ def _update(core, st: dict, inp: dict) -> dict:
 
     (_, _), vjp, out = torch.func.vjp(losses, *views.values(), has_aux=True)
     one, zero = torch.ones(()), torch.zeros(())
-    g_pg = _cat(vjp((one, zero)), views)  # grad (V + ln pi), each row its seed's
-    g_model = _cat(vjp((zero, one)), views)  # grad L_model
+    g_pg = _rows(vjp((one, zero)), views)  # grad (V + ln pi), each row its seed's
+    g_model = _rows(vjp((zero, one)), views)  # grad L_model
     fb_all, ff_all = (
         dist.student_t(*(out.pop(f"{name}_all_{key}") for key in ("df", "loc", "scale")))
         for name in ("fb", "ff")
@@ -221,7 +211,9 @@ def _update(core, st: dict, inp: dict) -> dict:
     fb, ff = column(fb_all, 0), column(ff_all, 0)
     v, coef, delta = out["value"], out["coef"], out["delta"]
 
-    # the traces' divergence (fffb.traces): how far the last update moved the outputs at s
+    # the traces' divergence (fffb.traces): how far the last update moved the outputs at s;
+    # then each seed's coefficients of the tail (fffb.tail: the traces, the step's gradient,
+    # td-AmsProp and the t-soft target, run after the program)
     div = torch.zeros(n, 1)
     decay = torch.ones(n, dtype=torch.float64)
     coef64 = coef[:, 0].double()
@@ -239,71 +231,21 @@ def _update(core, st: dict, inp: dict) -> dict:
         decay = torch.exp(-cfg.kappa * divergence)
         st["divergence"].copy_(divergence * decay)
         coef_value = delta[:, 0].double() if cfg.value_loss == "mse" else coef64
-        model_weight = (tau64 if cfg.trace_model else coef64 + tau64).float()[:, None]
-        g = g_pg - g_model if cfg.trace_model else g_pg
-        e1 = st["e1"] * (cfg.gamma * cfg.lambda_max1 * decay).float()[:, None] + g
-        sign = torch.sign(e1)
-        e2 = torch.maximum(st["e2"] * (cfg.gamma * cfg.lambda_max2 * decay).float()[:, None]
-                           * sign, e1.abs()) * sign  # fmt: skip
-        st["e1"].copy_(e1)
-        st["e2"].copy_(e2)
-        grad = g_model * model_weight + e2 * (-coef64).float()[:, None]
-        if cfg.value_loss == "mse":
-            nv = core.n_value
-            fix = e2[:, :nv] * (coef64 - coef_value).float()[:, None]
-            grad = torch.cat([grad[:, :nv] + fix, grad[:, nv:]], dim=1)
+        # e1 <- e1 c1 + g, e2 <- max(e2 c2 sign(e1), |e1|) sign(e1) (g = grad (V + ln pi), minus
+        # grad L_model where the model term is traced); grad = model_weight grad L_model - c e2
+        # (+ (c - c_value) e2 on the value tensors)
+        out["c1"] = (cfg.gamma * cfg.lambda_max1 * decay).float()
+        out["c2"] = (cfg.gamma * cfg.lambda_max2 * decay).float()
+        out["a_model"] = (tau64 if cfg.trace_model else coef64 + tau64).float()
+        out["a_src"] = (-coef64).float()
+        out["a_fix"] = (coef64 - coef_value).float()
     else:
-        # grad L_all = -c grad(V + ln pi) + (c + tau) grad L_model (eq. 32; "mse": -delta grad V)
-        c = coef[:, :1]
-        grad = g_pg * (-c) + g_model * (c + inp["tau"])
-        if cfg.value_loss == "mse":
-            nv = core.n_value
-            fix = g_pg[:, :nv] * (c - delta)
-            grad = torch.cat([grad[:, :nv] + fix, grad[:, nv:]], dim=1)
-
-    # td-AmsProp (fffb.optim.BatchedTDAmsProp.step; k_dof finite)
-    beta1, beta2 = cfg.betas
-    numels = core.layout.numels
-    exp_avg_sq = st["exp_avg_sq"] * beta2 + grad * grad * (1.0 - beta2)
-    st["exp_avg_sq"].copy_(exp_avg_sq)
-    if cfg.amsgrad:
-        second = torch.maximum(st["max_exp_avg_sq"] * cfg.amsgrad, exp_avg_sq)
-        st["max_exp_avg_sq"].copy_(second)
-    else:
-        second = exp_avg_sq
-    gv = grad / (second.sqrt() / inp["bc2_sqrt"] + cfg.eps)
-    exp_avg = st["exp_avg"]
-    sq = _segment_sums((gv - exp_avg).square(), numels)
-    dim = core.optimizer.dim
-    dof = core.optimizer.dof
-    wt = (dim + dof) / (sq + dof)
-    w_t = st["w_t"]
-    betaw = w_t / (w_t + wt)
-    st["w_t"].copy_((w_t + wt) * beta1)
-    b = _expand(betaw, numels)
-    new_avg = exp_avg * b + gv * (1.0 - b)
-    st["exp_avg"].copy_(new_avg)
-    new_flat = flat + new_avg * inp["step_size"]
-    st["flat"].copy_(new_flat)
-
-    # t-soft update of V_target toward V (fffb.traces.BatchedTSoft.update)
-    nv = core.n_value
-    source, bar = new_flat[:, :nv], st["flat_target"]
-    diff = source - bar
-    tsoft = core.target
-    if math.isinf(tsoft.nu):
-        st["flat_target"].copy_(bar + diff * tsoft.tau)
-    else:
-        vnumels = core.value_layout.numels
-        delta_sq = diff * diff
-        ratio = delta_sq / (st["sigma2"] + tsoft.eps)
-        mean_ratio = _segment_sums(ratio, vnumels) / tsoft.counts
-        wk = (tsoft.nu + 1.0) / (tsoft.nu + mean_ratio)
-        rate = wk / (st["weight_sum"] + wk)
-        st["flat_target"].copy_(bar + diff * _expand(rate, vnumels))
-        st["sigma2"].copy_(st["sigma2"] * (1.0 - tsoft.tau)
-                           + delta_sq * _expand(wk, vnumels) * tsoft.tau)  # fmt: skip
-        st["weight_sum"].copy_((st["weight_sum"] + wk) * (1.0 - tsoft.tau))
+        # grad L_all = -c grad(V + ln pi) + (c + tau) grad L_model (eq. 32; "mse": -delta grad V,
+        # the value tensors' (c - delta) grad V added)
+        c = coef[:, 0]
+        out["c1"] = out["c2"] = torch.zeros(n)
+        out["a_src"], out["a_model"], out["a_fix"] = -c, c + inp["tau"][:, 0], c - delta[:, 0]
+    out["g_pg"], out["g_model"] = g_pg, g_model
 
     out["decay"], out["div"] = decay, div
     out["v_next"] = v_next
@@ -449,7 +391,11 @@ class CompiledStep:
         with torch.no_grad():
             if n == 1:
                 _two_row_storage(core)
-            out = _run(_program(core), self._state(), inp)
+            st = self._state()
+            out = _run(_program(core), st, inp)
+            tail.run(core, st, out.pop("g_pg"), out.pop("g_model"),
+                     {key: out.pop(key) for key in ("c1", "c2", "a_src", "a_model", "a_fix")},
+                     inp["bc2_sqrt"], inp["step_size"])  # fmt: skip
         core.temperature.update(out["delta"][:, 0])
         core.base = {"s": s1, "v": out["values"],
                      **{f"fb_{k}": out[f"fb_{k}"] for k in ("df", "loc", "scale")},
@@ -514,7 +460,8 @@ def _two_row_storage(core) -> None:
     """A lone seed's learning state (what the program reads and writes) as row 0 of two-row
     tensors, so the program runs on the two rows without copying them in and out at each step
     (:func:`_run`); their second row is a scratch seed (a copy of the first when made, then
-    computed from the first seed's inputs), which nothing reads. Done again whenever the state
+    computed by the program from the first seed's inputs; :mod:`fffb.tail` updates the first
+    row alone), which nothing reads. Done again whenever the state
     was replaced (a group that shrank to one seed)."""
     if all(_second_row(t) is not None for t in CompiledStep(core)._state().values()):
         return
@@ -540,4 +487,4 @@ def _run(program, st: dict, inp: dict) -> dict:
     inp2 = _padded(inp)
     _mark_dynamic(st2, inp2)
     out = program(st2, inp2)
-    return {k: v[:1] for k, v in out.items()}
+    return {k: tuple(x[:1] for x in v) if isinstance(v, tuple) else v[:1] for k, v in out.items()}
