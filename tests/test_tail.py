@@ -23,7 +23,7 @@ LOW, HIGH = np.full(1, -1.0), np.full(1, 1.0)
 CONFIGS = {
     "default": {},
     "mse-no-traces": {"value_loss": "mse", "traces": False},
-    "mse-traced-model": {"value_loss": "mse", "trace_model": True, "amsgrad": 0.0},
+    "mse-untraced-model": {"value_loss": "mse", "trace_model": False, "amsgrad": 0.0},
     "soft-target": {"target_tau": 0.1, "target_nu": math.inf},
 }
 KEYS = ("flat", "e1", "e2", "exp_avg_sq", "max_exp_avg_sq", "exp_avg", "w_t", "flat_target",
