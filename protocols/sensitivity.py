@@ -20,6 +20,8 @@ The variants, and the lead of the fidelity study (``docs/fidelity.md``) each one
 - ``fffb-target-tau-0.1``: the t-soft target update at tau 0.1 (nu as Table 1): the same lead with
   a target five times slower than the default's, where the plain soft update at 0.01 does not
   learn cart-pole in 300 episodes.
+- ``fffb-target-tau-0.25``: the same at tau 0.25, a target twice as slow as the default's, where
+  tau 0.1 reached the threshold in one run of ten.
 - ``fffb-tau-0.1``: optimality temperature tau 0.1: the exponential of eq. 24 no longer inert
   (with (1 - gamma)-scaled rewards, tau 1 makes c(delta) ~ delta).
 - ``fffb-traces-off-tau-0.1``: both (stage 2's combination of the two leads that stage 1 left
@@ -49,6 +51,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
         {"target_tau": 0.01, "target_nu": math.inf},
     ),
     "fffb-target-tau-0.1": ("study: t-soft target update at tau 0.1", {"target_tau": 0.1}),
+    "fffb-target-tau-0.25": ("study: t-soft target update at tau 0.25", {"target_tau": 0.25}),
     "fffb-tau-0.1": ("study: optimality temperature tau = 0.1", {"tau": 0.1}),
     "fffb-traces-off-tau-0.1": (
         "study: no eligibility traces and tau = 0.1",
