@@ -106,7 +106,8 @@ def _ablations(what: str) -> Callable[[Path], str]:
     rules, final-window IQM, episodes to threshold, probability of improvement over fffb) or
     the course of its runs (``course``: stage 2's metrics, reached, late collapses, final w,
     FF-dominant early) or where the heads end (``heads``: the final window's d, entropies, FF's
-    scale, FF's own clean score, and the eta path's share of FB's gradient)."""
+    scale, FF's own clean score, and the eta path's share of FB's gradient) or each policy's
+    score under each failure relative to clean, with its interval (``robustness``)."""
 
     def build(root: Path) -> str:
         from protocols import markdown as md
@@ -119,6 +120,9 @@ def _ablations(what: str) -> Callable[[Path], str]:
             return sensitivity.long_markdown(sensitivity.long_table(path))
         if what == "heads":
             return sensitivity.heads_markdown(sensitivity.heads_table(path))
+        if what == "robustness":
+            section = load_section(path)
+            return tables.robustness_intervals_markdown(tables.robustness_intervals(section))
         return md.frame(ablation_display(tables.ablation_table(load_section(path))))
 
     return build
@@ -130,6 +134,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "ablations-table": _ablations("table"),
     "ablations-course": _ablations("course"),
     "ablations-heads": _ablations("heads"),
+    "ablations-robustness": _ablations("robustness"),
     "sensitivity-early": _sensitivity("sensitivity-early", long=False),
     "sensitivity-cartpole-avx2": _sensitivity("sensitivity-cartpole-avx2", long=True),
     "collapse-fffb-seed7": _steps("sensitivity-cartpole-fffb-seed7-ep50-58"),

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 
@@ -257,6 +259,71 @@ def robustness_table(section: Section, relative_to: str = "none") -> pd.DataFram
                     }
                 )
     return pd.DataFrame(rows, columns=cols)
+
+
+def robustness_intervals(
+    section: Section,
+    relative_to: str = "none",
+    reps: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Per task, method, policy and failure at the final evaluation: ``relative`` = the mean over
+    runs of each run's mean score under the failure over the mean over runs of each run's mean
+    score under ``relative_to`` (what :func:`robustness_table` gives, its eval seeds paired),
+    with a percentile-bootstrap ``level`` interval over runs (``low``, ``high``: runs resampled
+    with replacement ``reps`` times, the ratio of the two means of each resample). NaN where the
+    mean clean score is not positive (:func:`reports.metrics.relative_score`)."""
+    cols = [*_KEY, "policy", "failure", "runs", "clean_score", "relative", "low", "high"]
+    runs = robustness_runs(section)  # failures in the protocol's order
+    if runs.empty:
+        return pd.DataFrame(columns=cols)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for (task, method, policy), g in runs.groupby([*_KEY, "policy"], sort=False, observed=True):
+        wide = g.pivot_table(index="run_id", columns="failure", values="score", observed=True)
+        if relative_to not in wide:
+            continue
+        order = [f for f in dict.fromkeys(runs["failure"]) if f in wide and f != relative_to]
+        for failure in order:
+            pair = wide[[failure, relative_to]].dropna().to_numpy(dtype=float)
+            if not len(pair):
+                continue
+            point = metrics.relative_score(pair[:, 0], pair[:, 1])
+            low = high = math.nan
+            if not math.isnan(point) and len(pair) > 1:
+                idx = rng.integers(0, len(pair), size=(reps, len(pair)))
+                clean = pair[idx, 1].mean(axis=1)
+                positive = clean > 0
+                ratios = pair[idx, 0].mean(axis=1) / np.where(positive, clean, 1.0)
+                ratios[~positive] = np.nan
+                low, high = np.nanpercentile(ratios, [50 * (1 - level), 50 * (1 + level)])
+            rows.append({"task": task, "method": method, "policy": policy, "failure": failure,
+                         "runs": len(pair), "clean_score": float(pair[:, 1].mean()),
+                         "relative": point, "low": float(low), "high": float(high)})  # fmt: skip
+    return pd.DataFrame(rows, columns=cols)
+
+
+def robustness_intervals_markdown(table: pd.DataFrame) -> str:
+    """One row per method and policy: its runs, mean clean score and, per failure, the relative
+    score with its interval."""
+    failures = list(dict.fromkeys(table["failure"]))
+    head = ["method", "policy", "runs", "clean score", *[f"{f} [95% CI]" for f in failures]]
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+    for (method, policy), g in table.groupby(["method", "policy"], sort=False, observed=True):
+        by = {r.failure: r for r in g.itertuples()}
+        first = g.iloc[0]
+        cells = [str(method), str(policy), str(int(first["runs"])), f"{first['clean_score']:.1f}"]
+        for f in failures:
+            r = by.get(f)
+            if r is None or math.isnan(r.relative):
+                cells.append("-")
+            elif math.isnan(r.low):
+                cells.append(f"{r.relative:.2f}")
+            else:
+                cells.append(f"{r.relative:.2f} [{r.low:.2f}, {r.high:.2f}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def robustness_runs(section: Section) -> pd.DataFrame:

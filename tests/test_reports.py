@@ -348,6 +348,23 @@ def test_robustness_and_severity(built):
     assert figures.robustness(per_run, "cartpole-bullet") is not None
 
 
+def test_robustness_intervals_are_the_tables_ratios_with_bootstrap_intervals_over_runs(built):
+    proto, _, _ = built
+    section = load_section(proto)
+    rob = tables.robustness_table(section).set_index(["method", "policy", "failure"])
+    ci = tables.robustness_intervals(section).set_index(["method", "policy", "failure"])
+    assert "none" not in set(ci.index.get_level_values("failure"))
+    for key, row in ci.iterrows():
+        assert row["relative"] == pytest.approx(rob.loc[key, "relative"])
+        assert row["low"] <= row["relative"] + 1e-12 <= row["high"] + 2e-12
+    again = tables.robustness_intervals(section).set_index(["method", "policy", "failure"])
+    pd.testing.assert_frame_equal(ci, again)  # seeded: the same intervals every time
+    table = tables.robustness_intervals_markdown(ci.reset_index())
+    assert table.splitlines()[0].startswith("| method | policy | runs | clean score |")
+    section.evals["score"] -= 3000.0  # every clean score negative: no ratio, no interval
+    assert tables.robustness_intervals(section)["relative"].isna().all()
+
+
 def test_robustness_figure_is_drawn_for_negative_scores_and_changes_keep_their_digits(built):
     """A cost-like task (every score negative): the ratio is undefined, yet the figure has each
     run's points and the table shows a 1e-3 change with three significant digits."""
