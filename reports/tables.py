@@ -278,7 +278,6 @@ def robustness_intervals(
     runs = robustness_runs(section)  # failures in the protocol's order
     if runs.empty:
         return pd.DataFrame(columns=cols)
-    rng = np.random.default_rng(seed)
     rows = []
     for (task, method, policy), g in runs.groupby([*_KEY, "policy"], sort=False, observed=True):
         wide = g.pivot_table(index="run_id", columns="failure", values="score", observed=True)
@@ -292,6 +291,7 @@ def robustness_intervals(
             point = metrics.relative_score(pair[:, 0], pair[:, 1])
             low = high = math.nan
             if not math.isnan(point) and len(pair) > 1:
+                rng = np.random.default_rng(seed)  # per row: no row depends on the others
                 idx = rng.integers(0, len(pair), size=(reps, len(pair)))
                 clean = pair[idx, 1].mean(axis=1)
                 positive = clean > 0
