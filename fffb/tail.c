@@ -133,7 +133,8 @@ static float first_pass_for(int64_t m, const float *g_pg, const float *g_model, 
                             int traces, int trace_model, int use_max, int fix, float c1,
                             float c2, float a_src, float a_model, float a_fix, float beta2,
                             float one_beta2, float amsgrad, float bc2_sqrt, float eps) {
-    switch ((traces != 0) << 3 | (trace_model != 0) << 2 | (use_max != 0) << 1 | (fix != 0)) {
+    /* the model term's trace (trace_model) only counts with traces */
+    switch ((traces != 0) << 3 | (traces && trace_model) << 2 | (use_max != 0) << 1 | (fix != 0)) {
     case 0: return FIRST_PASS(0, 0, 0, 0);
     case 1: return FIRST_PASS(0, 0, 0, 1);
     case 2: return FIRST_PASS(0, 0, 1, 0);
@@ -146,7 +147,7 @@ static float first_pass_for(int64_t m, const float *g_pg, const float *g_model, 
     case 13: return FIRST_PASS(1, 1, 0, 1);
     case 14: return FIRST_PASS(1, 1, 1, 0);
     case 15: return FIRST_PASS(1, 1, 1, 1);
-    default: return FIRST_PASS(0, 0, use_max, fix); /* trace_model without traces: unused */
+    default: return FIRST_PASS(traces, trace_model, use_max, fix); /* not reached */
     }
 }
 

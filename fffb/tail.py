@@ -123,6 +123,12 @@ def run(core, st: dict, g_pg, g_model, coefficients: dict, bc2_sqrt, step_size) 
         for g, name in ((g_pg[k], "g_pg"), (g_model[k], "g_model")):
             if g.shape[0] != n or g[0].numel() != m:
                 raise ValueError(f"{name}[{k}]: [{n}, {m}] needed, got {tuple(g.shape)}")
+    shapes = {"flat": (n, p), "e1": (n, p), "e2": (n, p), "exp_avg_sq": (n, p),
+              "max_exp_avg_sq": (n, p), "exp_avg": (n, p), "w_t": (n, len(numels)),
+              "flat_target": (n, nv), "sigma2": (n, nv), "weight_sum": (n, kv)}  # fmt: skip
+    for key, shape in shapes.items():  # the C code indexes them by these sizes
+        if tuple(st[key].shape) != shape:
+            raise ValueError(f"{key}: {list(shape)} needed, got {list(st[key].shape)}")
     opt, target = core.optimizer, core.target
     coef = {key: _rows(coefficients[key], n, key) for key in ("c1", "c2", "a_src", "a_model",
                                                                 "a_fix")}  # fmt: skip

@@ -176,5 +176,8 @@ def test_bad_gradients_are_refused_with_what_is_needed():
     core, st, g_pg, g_model, coefficients, bc2, size = _problem(FFFBConfig(), 2)
     with pytest.raises(ValueError, match=r"g_pg\[0\]: \[2, \d+\] needed"):
         tail.run(core, st, (g_pg[0][:1], *g_pg[1:]), g_model, coefficients, bc2, size)
+    with pytest.raises(ValueError, match=r"w_t: \[2, \d+\] needed"):
+        tail.run(core, {**st, "w_t": st["w_t"][:, :-1].contiguous()}, g_pg, g_model,
+                 coefficients, bc2, size)  # fmt: skip
     with pytest.raises(ValueError, match="contiguous float32"):
         tail.run(core, st, (g_pg[0].double(), *g_pg[1:]), g_model, coefficients, bc2, size)
