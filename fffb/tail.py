@@ -33,7 +33,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "library", "run"]
+__all__ = ["cache_dir", "compiler", "library", "run"]
 
 _SOURCE = Path(__file__).with_name("tail.c")
 
@@ -54,11 +54,16 @@ def _flags() -> list[str]:
     return flags
 
 
+def compiler() -> str | None:
+    """The C compiler the library is built with: ``$CC``, else ``cc`` or ``gcc`` on PATH."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
 @functools.cache
 def library() -> ctypes.CDLL:
     """``fffb/tail.c`` compiled (once per machine, source and flags) and loaded."""
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if compiler is None:
+    cc = compiler()
+    if cc is None:
         raise RuntimeError(
             "the compiled update needs a C compiler (cc or gcc on PATH, or $CC), as "
             "torch.compile's C++ backend does; or run with --kernels fused"
@@ -71,7 +76,7 @@ def library() -> ctypes.CDLL:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=path.parent) as tmp:  # then one atomic rename:
             built = Path(tmp) / path.name  # processes that build it at once each get a whole file
-            result = subprocess.run([compiler, *flags, "-o", str(built), str(_SOURCE), "-lm"],
+            result = subprocess.run([cc, *flags, "-o", str(built), str(_SOURCE), "-lm"],
                                     capture_output=True, text=True)  # fmt: skip
             if result.returncode != 0:
                 raise RuntimeError(f"compiling {_SOURCE} failed:\n{result.stderr}")

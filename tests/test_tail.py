@@ -4,8 +4,6 @@ t-soft target), from random states and gradients. Needs a C compiler (as the com
 no torch.compile, so it runs in every test run."""
 
 import math
-import os
-import shutil
 
 import numpy as np
 import pytest
@@ -15,8 +13,7 @@ from fffb import FFFBConfig, tail
 from fffb.method import BatchedFFFB
 
 pytestmark = pytest.mark.skipif(
-    not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")),
-    reason="no C compiler (the compiled path needs one)",
+    tail.compiler() is None, reason="no C compiler (the compiled path needs one)"
 )
 
 LOW, HIGH = np.full(1, -1.0), np.full(1, 1.0)
@@ -158,9 +155,8 @@ def test_the_numbers_do_not_depend_on_the_vector_width(monkeypatch, tmp_path):
     wide = _clone(st)
     tail.run(core, wide, *problem[2:])
     monkeypatch.setenv("FFFB_CACHE", str(tmp_path))
-    monkeypatch.setattr(tail, "_flags", lambda: [f for f in ("-O3", "-ffp-contract=off",
-                                                             "-fno-math-errno", "-fPIC",
-                                                             "-shared")])  # fmt: skip
+    baseline = [f for f in tail._flags() if f != "-mavx2"]
+    monkeypatch.setattr(tail, "_flags", lambda: baseline)
     tail.library.cache_clear()
     try:
         narrow = _clone(st)
