@@ -7,12 +7,14 @@ update as a few thousand separate ATen operations per step: the forward of every
 and the t-soft target. Here the same computation is two pieces: from the TD error to the two
 gradients and each seed's coefficients, one function compiled by ``torch.compile`` (inductor's
 C++ backend), where the gradients come from ``torch.func.vjp`` of the losses with respect to each
-parameter tensor (views of the flat buffer [N, P]) and the small products of batch-1 inputs are
-broadcast multiplies and reductions the compiler fuses with their neighbours (BLAS is slow at 1-2
-rows), except the weights' gradients, which are batched matrix products (:class:`_Linear`); then
-the element-wise tail (the traces, the step's gradient, td-AmsProp and the t-soft target), one
-C function (:mod:`fffb.tail`) that reads each gradient tensor where the program wrote it and
-makes one pass per seed and tensor. Measured: README, "How long it takes here".
+parameter tensor (views of the flat buffer [N, P]) but the linear layers' weights, and the small
+products of batch-1 inputs are broadcast multiplies and reductions the compiler fuses with their
+neighbours (BLAS is slow at 1-2 rows). A weight's gradient is an outer product of 1-2 rows: the
+program returns its factors, the gradient of the layer's output (that of a zero probe added to
+it, :class:`_Heads`) and the layer's input, and never forms it; then the element-wise tail (the
+weights' gradients formed in cache, the traces, the step's gradient, td-AmsProp and the t-soft
+target), one C function (:mod:`fffb.tail`) that reads each gradient where the program wrote it
+and makes one pass per seed and tensor. Measured: README, "How long it takes here".
 
 What stays outside, in eager code: acting (each seed's draws come from its own generator, in a
 single-seed run's order; its heads pi_FB and pi_FF, and q for the update's draws, come from a
@@ -48,57 +50,40 @@ from fffb import distributions as dist
 from fffb import heap, invariant, tail
 from fffb.losses import coefficient, graph_cut, model_loss, traj_loss
 from fffb.losses import value_loss as value_loss_fn
-from fffb.method import DIAGNOSE_EVERY, BatchedParts, column, draw_t
+from fffb.method import DIAGNOSE_EVERY, PARTS, BatchedParts, column, draw_t
 
 __all__ = ["CompiledStep"]
 
 
-class _Linear(torch.autograd.Function):
-    """x [N, B, in] @ weight [N, out, in]^T + bias [N, out]. The forward and the input's gradient
-    are broadcast multiplies and sums (B is 1-2 here: fusable reductions, not BLAS calls); the
-    weight's gradient, an outer product of B rows, is one batched matrix product: written as a
-    multiply, inductor flattens it to one loop over out * in whose operands it cannot vectorise
-    (in = 100 is not a multiple of the vector width), a scalar loop several times slower."""
-
-    @staticmethod
-    def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        return (x.unsqueeze(-2) * weight.unsqueeze(1)).sum(-1) + bias.unsqueeze(1)
-
-    @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        ctx.save_for_backward(inputs[0], inputs[1])
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        x, weight = ctx.saved_tensors
-        grad_x = (grad.unsqueeze(-1) * weight.unsqueeze(1)).sum(-2)
-        rows, inputs = grad.transpose(1, 2), x
-        if x.shape[1] == 1:  # inductor writes a product over one row as that scalar loop again
-            rows = torch.cat([rows, torch.zeros_like(rows)], dim=2)
-            inputs = torch.cat([inputs, torch.zeros_like(inputs)], dim=1)
-        return grad_x, torch.bmm(rows, inputs), grad.sum(1)
-
-
 def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    return _Linear.apply(x, weight, bias)
+    """x [N, B, in] @ weight [N, out, in]^T + bias [N, out], as a broadcast multiply and a sum
+    (B is 1-2 here: fusable reductions, not BLAS calls); its gradient with respect to x is one
+    too. No weight's gradient is taken through it (:class:`_Heads`' probes)."""
+    return (x.unsqueeze(-2) * weight.unsqueeze(1)).sum(-1) + bias.unsqueeze(1)
 
 
-def _mlp(x: torch.Tensor, layers) -> torch.Tensor:
-    for weight, bias, gain, shift in layers:
-        x = torch.nn.functional.layer_norm(_linear(x, weight, bias), (weight.shape[1],))
-        if gain is not None:
-            x = x * gain.unsqueeze(1) + shift.unsqueeze(1)
-        x = invariant.silu(x)
-    return x
+def linear_weights(core) -> list[str]:
+    """The names of the linear layers' weights (each part's body layers, then its head), which
+    the program does not differentiate: :class:`_Heads`' probes."""
+    depth = len(core.cfg.hidden_sizes)
+    body = [f"body.body.{3 * k}.weight" for k in range(depth)]
+    return [f"{name}.{key}" for name in PARTS for key in [*body, "head.weight"]]
 
 
 class _Heads(BatchedParts):
     """:class:`fffb.method.BatchedParts` over parameter views of the flat buffers, with the
     batch-1 linear layers as a broadcast multiply and a sum (no reservoirs: the program receives
     the ESN features). ``target``: the t-soft target's flat row, which replaces the value head's
-    views."""
+    views.
 
-    def __init__(self, core, views: dict, target: torch.Tensor | None = None) -> None:
+    ``probes`` (weight name -> zeros [N, B, out]): added to that linear layer's output, so the
+    gradient with respect to a probe is the gradient of the layer's output, from which the
+    weight's (its outer products with the layer's input, recorded in ``inputs``) is formed by
+    :mod:`fffb.tail` inside its pass, never stored; the weights themselves are then constants
+    of the backward pass (not differentiated)."""
+
+    def __init__(self, core, views: dict, target: torch.Tensor | None = None,
+                 probes: dict | None = None) -> None:  # fmt: skip
         views = dict(views)
         if target is not None:
             n, offset = target.shape[0], 0
@@ -108,9 +93,26 @@ class _Heads(BatchedParts):
                 views[name] = target[:, offset : offset + numel].view(n, *shape)
                 offset += numel
         super().__init__(core._template, views, {}, core.cfg)
+        self.probes, self.inputs = probes, {}
+
+    def _linear(self, key: str, x, weight, bias) -> torch.Tensor:
+        y = _linear(x, weight, bias)
+        if self.probes is None:
+            return y
+        probe = self.probes[key]
+        if probe.shape != y.shape:  # a broadcast would sum the rows' gradients
+            raise ValueError(f"{key}'s probe: {list(y.shape)} needed, got {list(probe.shape)}")
+        self.inputs[key] = x.detach()
+        return y + probe
 
     def _head(self, name: str, x: torch.Tensor) -> torch.Tensor:
-        return _linear(_mlp(x, self.mlps[name]), *self.heads[name])
+        for k, (weight, bias, gain, shift) in enumerate(self.mlps[name]):
+            y = self._linear(f"{name}.body.body.{3 * k}.weight", x, weight, bias)
+            x = torch.nn.functional.layer_norm(y, (weight.shape[1],))
+            if gain is not None:
+                x = x * gain.unsqueeze(1) + shift.unsqueeze(1)
+            x = invariant.silu(x)
+        return self._linear(f"{name}.head.weight", x, *self.heads[name])
 
 
 def _split(flat: torch.Tensor, core) -> dict[str, torch.Tensor]:
@@ -123,11 +125,19 @@ def _split(flat: torch.Tensor, core) -> dict[str, torch.Tensor]:
     return views
 
 
-def _rows(grads, views) -> tuple[torch.Tensor, ...]:
-    """Per-tensor gradients (None: unused, zero) -> each as [N, numel], one row per seed."""
-    n = next(iter(views.values())).shape[0]
-    return tuple(torch.zeros_like(v).reshape(n, -1) if g is None else g.reshape(n, -1)
-                 for g, v in zip(grads, views.values(), strict=True))  # fmt: skip
+def _rows(grads, views) -> dict[str, torch.Tensor]:
+    """name -> its tensor's gradient (None: unused, zero) as [N, numel], one row per seed."""
+    return {name: (torch.zeros_like(v) if g is None else g).reshape(v.shape[0], -1)
+            for g, (name, v) in zip(grads, views.items(), strict=True)}  # fmt: skip
+
+
+def _probe_rows(core, s, s1, inp) -> dict[str, int]:
+    """Each linear layer's batch of rows B in the losses (what its probe's shape needs)."""
+    k = core.cfg.mc_samples
+    per_part = {"value": s.shape[1] + s1.shape[1], "fb": s.shape[1] + s1.shape[1],
+                "ff": inp["ha_feat"].shape[1], "encoder": s.shape[1],
+                "prior": inp["hs_feat"].shape[1], "dynamics": k, "decoder": k}  # fmt: skip
+    return {key: per_part[key.split(".")[0]] for key in linear_weights(core)}
 
 
 def _update(core, st: dict, inp: dict) -> dict:
@@ -147,10 +157,18 @@ def _update(core, st: dict, inp: dict) -> dict:
     # eq. 1: delta = r + gamma V_target(s') - V(s); V(s') = 0 at a terminal state
     v_next = target.value(s1).detach().masked_fill(inp["terminated"][:, None], 0.0)
 
-    names = core.param_names
+    # the weights of the linear layers are constants here; the gradients of their outputs come
+    # from a probe on each (_Heads), the other tensors' gradients from vjp
+    names, weights = core.param_names, linear_weights(core)
+    others = {name: v for name, v in views.items() if name not in set(weights)}
+    shapes = dict(zip(names, core.param_shapes, strict=True))
+    rows = _probe_rows(core, s, s1, inp)
+    probes = {key: flat.new_zeros(n, rows[key], shapes[key][0]) for key in weights}
 
     def losses(*params):
-        parts = _Heads(core, dict(zip(names, params, strict=True)))
+        given = dict(zip([*others, *probes], params, strict=True))
+        parts = _Heads(core, {**views, **{name: given[name] for name in others}},
+                       probes={key: given[key] for key in probes})  # fmt: skip
         values = parts.value(torch.cat([s, s1], dim=1))
         v = values[:, :1]
         delta = (cfg.reward_multiplier * inp["reward"]).float() + cfg.gamma * v_next - v.detach()
@@ -198,12 +216,16 @@ def _update(core, st: dict, inp: dict) -> dict:
                **{f"{name}_all_{key}": getattr(d_all, key) for name, d_all in
                   (("fb", fb_all), ("ff", ff_all)) for key in ("df", "loc", "scale")}}  # fmt: skip
         aux = {key: val.detach() for key, val in aux.items()}
+        # the layers' inputs in the layout's order (fffb.tail.run's)
+        aux["inputs"] = tail.pack([parts.inputs[key] for key in names if key in probes])
         return ((v + log_pi).sum(), loss_model.sum()), aux
 
-    (_, _), vjp, out = torch.func.vjp(losses, *views.values(), has_aux=True)
+    primals = {**others, **probes}
+    (_, _), vjp, out = torch.func.vjp(losses, *primals.values(), has_aux=True)
     one, zero = torch.ones(()), torch.zeros(())
-    g_pg = _rows(vjp((one, zero)), views)  # grad (V + ln pi), each row its seed's
-    g_model = _rows(vjp((zero, one)), views)  # grad L_model
+    # grad (V + ln pi) and grad L_model, each row its seed's (a weight's: its layer output's)
+    grads = [_rows(vjp(cotangent), primals) for cotangent in ((one, zero), (zero, one))]
+    out["g_pg"], out["g_model"] = (tail.pack([g[name] for name in names]) for g in grads)
     fb_all, ff_all = (
         dist.student_t(*(out.pop(f"{name}_all_{key}") for key in ("df", "loc", "scale")))
         for name in ("fb", "ff")
@@ -245,7 +267,6 @@ def _update(core, st: dict, inp: dict) -> dict:
         c = coef[:, 0]
         out["c1"] = out["c2"] = torch.zeros(n)
         out["a_src"], out["a_model"], out["a_fix"] = -c, c + inp["tau"][:, 0], c - delta[:, 0]
-    out["g_pg"], out["g_model"] = g_pg, g_model
 
     out["decay"], out["div"] = decay, div
     out["v_next"] = v_next
@@ -344,6 +365,16 @@ class CompiledStep:
     def __init__(self, core) -> None:
         self.core = core
 
+    def _rows(self, s, s1, inp) -> tuple:
+        """Each parameter tensor's batch of rows in :func:`fffb.tail.run`'s packed gradients
+        (a linear layer's weight: its layer's; 0: the tensor's own gradient)."""
+        key = (s.shape[1], s1.shape[1], inp["ha_feat"].shape[1], inp["hs_feat"].shape[1])
+        if self.__dict__.get("_rows_key") != key:
+            rows = _probe_rows(self.core, s, s1, inp)
+            self._rows_key = key
+            self._rows_of = tuple(rows.get(name, 0) for name in self.core.param_names)
+        return self._rows_of
+
     def _state(self) -> dict[str, torch.Tensor]:
         c = self.core
         return {"flat": c.flat, "flat_target": c.flat_target, "exp_avg": c.optimizer.exp_avg,
@@ -393,9 +424,10 @@ class CompiledStep:
                 _two_row_storage(core)
             st = self._state()
             out = _run(_program(core), st, inp)
-            tail.run(core, st, out.pop("g_pg"), out.pop("g_model"),
-                     {key: out.pop(key) for key in ("c1", "c2", "a_src", "a_model", "a_fix")},
-                     inp["bc2_sqrt"], inp["step_size"])  # fmt: skip
+            coefficients = {key: out.pop(key) for key in ("c1", "c2", "a_src", "a_model", "a_fix")}
+            tail.run(core, st, out.pop("g_pg"), out.pop("g_model"), coefficients,
+                     inp["bc2_sqrt"], inp["step_size"], self._rows(s, s1, inp),
+                     out.pop("inputs"))  # fmt: skip
         core.temperature.update(out["delta"][:, 0])
         core.base = {"s": s1, "v": out["values"],
                      **{f"fb_{k}": out[f"fb_{k}"] for k in ("df", "loc", "scale")},

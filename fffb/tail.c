@@ -5,7 +5,9 @@
  *
  * Each seed's tensors are walked one after another; a tensor (at most ~10k floats here) is read
  * from memory once, its values for t-momentum's second pass are kept in a scratch row that stays
- * in cache, and every state array is written once. Every operation is an IEEE one of float32
+ * in cache, and every state array is written once; a linear layer's weight's two gradients
+ * are formed from their factors (the layer's output gradients and input, 1-2 rows) into a
+ * scratch row as well, so they never travel to memory. Every operation is an IEEE one of float32
  * (add, multiply, divide, sqrt, compare), in the order of the torch expressions it stands for
  * (tests/test_tail.py has them), compiled without contraction of multiply-adds
  * (-ffp-contract=off), so an element's value does not depend on the vector width; the
@@ -151,19 +153,49 @@ static float first_pass_for(int64_t m, const float *g_pg, const float *g_model, 
     }
 }
 
+/* A linear layer's weight gradients, [out, in] each, into formed[0, m) (from the output
+ * gradients r_pg [nb, out]) and formed[m, 2m) (r_model): sum over b of r[b, o] x[b, j], b in
+ * order (x: the layer's input [nb, in]). */
+static void outer(int64_t nb, int64_t out, int64_t in, const float *r_pg, const float *r_model,
+                  const float *x, float *formed) {
+    const int64_t m = out * in;
+    for (int64_t o = 0; o < out; o++) {
+        float *fp = formed + o * in, *fm = formed + m + o * in;
+        const float p0 = r_pg[o], m0 = r_model[o];
+        for (int64_t j = 0; j < in; j++) {
+            fp[j] = p0 * x[j];
+            fm[j] = m0 * x[j];
+        }
+        for (int64_t b = 1; b < nb; b++) {
+            const float pb = r_pg[b * out + o], mb = r_model[b * out + o];
+            const float *xb = x + b * in;
+            for (int64_t j = 0; j < in; j++) {
+                fp[j] = fp[j] + pb * xb[j];
+                fm[j] = fm[j] + mb * xb[j];
+            }
+        }
+    }
+}
+
 /* The whole tail for seeds 0..n-1 (row i of every [n, ...] array is seed i's).
  *
- * flat, e1, e2, v, vmax, avg: [n, p]; w_t: [n, k]; dim, dof: [k]; g_pg[t], g_model[t]: tensor
- * t's gradients, [n, numels[t]]; per-seed coefficients c1, c2 (trace decays), a_src (of e2, or
+ * flat, e1, e2, v, vmax, avg: [n, p]; w_t: [n, k]; dim, dof: [k]; g_pg, g_model: [n, gsize],
+ * tensor t's gradients at columns goff[t] on: its [numels[t]] gradient, or, where rows[t] > 0 (a
+ * linear layer's weight [out, in] with out = outs[t]), the gradients of the layer's output,
+ * [rows[t], out], with its input [rows[t], in] at columns xoff[t] of xs [n, xsize]: the
+ * weight's gradient, sum_b g[b, o] x[b, i] (b in order), is formed here into formed (2
+ * numels[t] floats, in cache) and never stored; per-seed coefficients c1, c2 (trace decays), a_src (of e2, or
  * of grad (V + ln pi) without traces), a_model (of grad L_model), a_fix (the MSE value loss's
  * correction of the value tensors' gradient), bc2_sqrt, step_size: [n].
  * target, sigma2: [n, nv]; weight_sum: [n, kv]; counts: [kv]: the t-soft target of the first kv
  * tensors (the value head's, nv elements); tsoft_nu < 0 for the plain soft update; one_tau
  * = 1 - tsoft_tau, nu_1 = tsoft_nu + 1 and one_beta2 = 1 - beta2 (each rounded once from the
  * double the Python code has, as its float32 arithmetic takes them).
- * scratch: at least max(numels) floats. */
-void fffb_tail(int64_t n, int64_t p, int64_t k, const int64_t *numels, const float **g_pg,
-               const float **g_model, float *flat, float *e1, float *e2, float *v, float *vmax,
+ * scratch, formed: at least max(numels) and 2 max(numels) floats. */
+void fffb_tail(int64_t n, int64_t p, int64_t k, const int64_t *numels, const float *g_pg,
+               const float *g_model, int64_t gsize, const int64_t *goff, const int64_t *rows,
+               const int64_t *outs, const float *xs, int64_t xsize, const int64_t *xoff,
+               float *formed, float *flat, float *e1, float *e2, float *v, float *vmax,
                float *avg, float *w_t, const float *dim, const float *dof, const float *c1,
                const float *c2, const float *a_src, const float *a_model, const float *a_fix,
                const float *bc2_sqrt, const float *step_size, int traces, int trace_model,
@@ -177,7 +209,13 @@ void fffb_tail(int64_t n, int64_t p, int64_t k, const int64_t *numels, const flo
             const int64_t m = numels[t];
             const int64_t at = i * p + off;
             float *gv = scratch;
-            float sq = first_pass_for(m, g_pg[t] + i * m, g_model[t] + i * m, e1 + at, e2 + at,
+            const float *gp = g_pg + i * gsize + goff[t], *gm = g_model + i * gsize + goff[t];
+            if (rows[t] > 0) {
+                outer(rows[t], outs[t], m / outs[t], gp, gm, xs + i * xsize + xoff[t], formed);
+                gp = formed;
+                gm = formed + m;
+            }
+            float sq = first_pass_for(m, gp, gm, e1 + at, e2 + at,
                                       v + at, vmax + at, avg + at, gv, traces, trace_model,
                                       use_max, mse && t < kv, c1[i], c2[i], a_src[i],
                                       a_model[i], a_fix[i], beta2, one_beta2, amsgrad,

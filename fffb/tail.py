@@ -1,21 +1,22 @@
 """The compiled update's element-wise tail as one C function (``fffb/tail.c``): the traces, the
 step's gradient, td-AmsProp and the t-soft target, in one pass per seed and tensor.
 
-Inductor compiles that arithmetic into ~30 passes over the seed batch's [N, P] buffers (the
-per-tensor sums of t-momentum and t-soft split it, and the gradients are gathered into flat rows
-first); it is memory-bound, and the least it can cost is one read of each of the 8 arrays it
-needs and one write of each of the 6 it changes. ``fffb/tail.c`` does that: it walks each seed's
-tensors one after another, takes a tensor's gradients from the tensors the backward pass wrote
-(no flat copy), and keeps what t-momentum's second pass needs in a scratch row that stays in
-cache. Its arithmetic is float32 IEEE operations in the order of the Python expressions of the
-eager code it stands for, with no contraction of multiply-adds, and the per-tensor sums are taken
-in a fixed order of its own, so a seed's numbers do not depend on its batch or on the CPU's
+Inductor compiles that arithmetic into ~30 passes over the seed batch's [N, P] buffers (the per-
+tensor sums of t-momentum and t-soft split it, and the gradients are gathered into flat rows first);
+it is memory-bound, and the least it can cost is one read of each of the 8 arrays it needs and one
+write of each of the 6 it changes. ``fffb/tail.c`` does that: it walks each seed's tensors one after
+another, takes a tensor's gradients from the tensors the backward pass wrote (no flat copy; a linear
+layer's weight's, an outer product of 1-2 rows, formed from its factors into a row that stays in
+cache, never written to memory), and keeps what t-momentum's second pass needs in a scratch row that
+stays in cache. Its arithmetic is float32 IEEE operations in the order of the Python expressions of
+the eager code it stands for, with no contraction of multiply-adds, and the per-tensor sums are
+taken in a fixed order of its own, so a seed's numbers do not depend on its batch or on the CPU's
 vector width; they differ from the eager path's at float32 rounding (ATen's fused operations,
 ``addcmul`` for one, and its sums round in their own order), as the compiled program's do.
 
-The C file is compiled once per machine with the system's C compiler (``cc``, as inductor uses
-one for the rest of the program), into ``$FFFB_CACHE`` (default ``~/.cache/fffb-bench``), named
-by the hash of its source and flags, and loaded with :mod:`ctypes`.
+The C file is compiled once per machine with the system's C compiler (``cc``, as inductor uses one
+for the rest of the program), into ``$FFFB_CACHE`` (default ``~/.cache/fffb-bench``), named by the
+hash of its source and flags, and loaded with :mod:`ctypes`.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "compiler", "library", "run"]
+__all__ = ["cache_dir", "compiler", "library", "pack", "run"]
 
 _SOURCE = Path(__file__).with_name("tail.c")
 
@@ -85,8 +86,8 @@ def library() -> ctypes.CDLL:
     p, i64, f32, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float, ctypes.c_int
     lib.fffb_tail.restype = None
     lib.fffb_tail.argtypes = (
-        [i64, i64, i64, p, p, p] + [p] * 9 + [p] * 7 + [i32] * 4 + [f32] * 5
-        + [i64, i64, p, p, p, p] + [f32] * 5 + [p]
+        [i64, i64, i64, p, p, p, i64, p, p, p, p, i64, p, p] + [p] * 9 + [p] * 7 + [i32] * 4
+        + [f32] * 5 + [i64, i64, p, p, p, p] + [f32] * 5 + [p]
     )  # fmt: skip
     return lib
 
@@ -110,26 +111,72 @@ def _rows(v: torch.Tensor, n: int, what: str) -> torch.Tensor:
 _SCRATCH: dict[int, torch.Tensor] = {}
 
 
-def run(core, st: dict, g_pg, g_model, coefficients: dict, bc2_sqrt, step_size) -> None:
+def pack(tensors) -> torch.Tensor:
+    """Per-tensor pieces [N, ...] as one [N, G] row per seed, in order (what :func:`run`
+    takes)."""
+    return torch.cat([t.reshape(t.shape[0], -1) for t in tensors], dim=1)
+
+
+class _Plan:
+    """Where each tensor's gradient (and a weight's layer input) lies in :func:`run`'s packed
+    rows, as the C function's arrays; made once per core and ``rows``."""
+
+    def __init__(self, core, rows: tuple) -> None:
+        numels = list(core.layout.numels)
+        if sum(numels[: core.n_value_tensors]) != core.n_value:
+            raise ValueError("the value tensors and the layout disagree")
+        if len(rows) != len(numels):
+            raise ValueError(f"rows: one entry per tensor ({len(numels)}) needed, got {len(rows)}")
+        goff, xoff, outs, g, x = [], [], [], 0, 0
+        for k, (b, shape) in enumerate(zip(rows, core.param_shapes, strict=True)):
+            if not isinstance(b, int) or b < 0 or (b and len(shape) != 2):
+                raise ValueError(f"rows[{k}]: 0, or a linear layer's batch of rows for a weight "
+                                 f"[out, in], needed; got {b!r} for {list(shape)}")  # fmt: skip
+            goff.append(g)
+            xoff.append(x)
+            outs.append(shape[0] if b else 0)
+            g += b * shape[0] if b else numels[k]
+            x += b * shape[1] if b else 0
+        i64 = ctypes.c_int64 * len(numels)
+        self.k, self.gsize, self.xsize, self.largest = len(numels), g, x, max(numels)
+        self.numels, self.goff, self.xoff = i64(*numels), i64(*goff), i64(*xoff)
+        self.rows, self.outs = i64(*rows), i64(*outs)
+
+
+def _plan(core, rows: tuple) -> _Plan:
+    plans = core.__dict__.setdefault("_tail_plans", {})
+    plan = plans.get(rows)
+    if plan is None:
+        plan = plans[rows] = _Plan(core, rows)
+    return plan
+
+
+def run(core, st: dict, g_pg: torch.Tensor, g_model: torch.Tensor, coefficients: dict,
+        bc2_sqrt, step_size, rows: tuple | None = None,
+        inputs: torch.Tensor | None = None) -> None:  # fmt: skip
     """The tail for every seed of ``core``: reads the gradients ``g_pg`` (of V + ln pi) and
-    ``g_model`` (of L_model), one [N, numel] tensor per parameter tensor in the layout's order,
-    and writes ``st``'s traces, optimizer state, parameters and target (the names of
+    ``g_model`` (of L_model), each [N, G], every parameter tensor's in the layout's order
+    (:func:`pack`): its gradient, or, where ``rows[k]`` = B > 0 (tensor k a linear layer's
+    weight [out, in]), the gradients of the layer's output [B, out], with the layer's input
+    [B, in] in ``inputs`` [N, X] (those of every such tensor, in order): the weight's gradient,
+    the outer products summed over B, is formed in the C code and never stored. It writes
+    ``st``'s traces, optimizer state, parameters and target (the names of
     :meth:`fffb.compiled.CompiledStep._state`). ``coefficients``: per-seed ``c1``, ``c2`` (the
     traces' decays), ``a_src`` (of e2, or of g_pg without traces), ``a_model`` (of g_model) and
     ``a_fix`` (the MSE value loss's correction on the value tensors)."""
-    cfg, lay = core.cfg, core.layout
-    numels = list(lay.numels)
+    cfg, numels = core.cfg, core.layout.numels
+    plan = _plan(core, (0,) * len(numels) if rows is None else tuple(rows))
     n, p = st["flat"].shape
     kv = core.n_value_tensors
-    nv = sum(numels[:kv])
-    if nv != core.n_value or len(g_pg) != len(numels) or len(g_model) != len(numels):
-        raise ValueError("gradients and layout disagree")
-    for k, m in enumerate(numels):
-        for g, name in ((g_pg[k], "g_pg"), (g_model[k], "g_model")):
-            if g.shape[0] != n or g[0].numel() != m:
-                raise ValueError(f"{name}[{k}]: [{n}, {m}] needed, got {tuple(g.shape)}")
+    nv = core.n_value
+    for g, name in ((g_pg, "g_pg"), (g_model, "g_model")):
+        if tuple(g.shape) != (n, plan.gsize):
+            raise ValueError(f"{name}: [{n}, {plan.gsize}] needed, got {list(g.shape)}")
+    if plan.xsize and (inputs is None or tuple(inputs.shape) != (n, plan.xsize)):
+        got = None if inputs is None else list(inputs.shape)
+        raise ValueError(f"inputs: [{n}, {plan.xsize}] (the layers' inputs) needed, got {got}")
     shapes = {"flat": (n, p), "e1": (n, p), "e2": (n, p), "exp_avg_sq": (n, p),
-              "max_exp_avg_sq": (n, p), "exp_avg": (n, p), "w_t": (n, len(numels)),
+              "max_exp_avg_sq": (n, p), "exp_avg": (n, p), "w_t": (n, plan.k),
               "flat_target": (n, nv), "sigma2": (n, nv), "weight_sum": (n, kv)}  # fmt: skip
     for key, shape in shapes.items():  # the C code indexes them by these sizes
         if tuple(st[key].shape) != shape:
@@ -138,17 +185,15 @@ def run(core, st: dict, g_pg, g_model, coefficients: dict, bc2_sqrt, step_size) 
     coef = {key: _rows(coefficients[key], n, key) for key in ("c1", "c2", "a_src", "a_model",
                                                                 "a_fix")}  # fmt: skip
     bc2, size = _rows(bc2_sqrt, n, "bc2_sqrt"), _rows(step_size, n, "step_size")
-    arr = ctypes.c_void_p * len(numels)
-    numel_arr = (ctypes.c_int64 * len(numels))(*numels)
-    pg = arr(*(_ptr(g, "g_pg") for g in g_pg))
-    pm = arr(*(_ptr(g, "g_model") for g in g_model))
-    scratch = _SCRATCH.get(max(numels))
-    if scratch is None:
-        scratch = _SCRATCH[max(numels)] = torch.empty(max(numels))
+    scratch = _SCRATCH.get(plan.largest)
+    if scratch is None:  # t-momentum's row, then the formed gradients' two
+        scratch = _SCRATCH[plan.largest] = torch.empty(3 * plan.largest)
     beta1, beta2 = cfg.betas
     nu = target.nu
     library().fffb_tail(
-        n, p, len(numels), numel_arr, pg, pm,
+        n, p, plan.k, plan.numels, _ptr(g_pg, "g_pg"), _ptr(g_model, "g_model"), plan.gsize,
+        plan.goff, plan.rows, plan.outs, _ptr(inputs, "inputs") if plan.xsize else None,
+        plan.xsize, plan.xoff, scratch.data_ptr() + 4 * plan.largest,
         *(_ptr(st[key], key) for key in ("flat", "e1", "e2", "exp_avg_sq", "max_exp_avg_sq",
                                          "exp_avg", "w_t")),
         _ptr(opt.dim, "dim"), _ptr(opt.dof, "dof"),

@@ -61,25 +61,45 @@ def test_compiled_needs_the_fast_optimizer_with_t_momentum():
 
 
 @pytest.mark.parametrize("rows", [1, 2])
-def test_the_programs_linear_layer_has_the_gradients_of_a_linear_layer(rows):
-    """fffb.compiled's linear layer (its own backward: a batched product for the weight's
-    gradient, a product over one row padded to two) against autograd through baddbmm, under
-    torch.func.vjp as the program calls it; eager, so it runs without --compiled."""
-    from fffb.compiled import _linear
+def test_a_weights_gradient_from_its_layers_probe_is_the_weights_gradient(rows, monkeypatch):
+    """fffb.compiled's probes: the gradient of each linear layer's output (a zero probe's),
+    multiplied out with the layer's recorded input and summed over the rows, is the gradient
+    of V with respect to that layer's weight, under torch.func.vjp as the program calls it;
+    eager (the program's sigmoid as when compiling), so it runs without --compiled."""
+    from fffb import invariant
+    from fffb.compiled import _Heads, _split, linear_weights
 
-    gen = torch.Generator().manual_seed(0)
-    x, weight, bias, grad = (torch.randn(*shape, generator=gen) for shape in (
-        (3, rows, 7), (3, 5, 7), (3, 5), (3, rows, 5)))  # fmt: skip
+    # the program's sigmoid (the eager one has no torch.func rule); torch.compiler itself is
+    # left alone (dynamo keeps the identity of its is_compiling)
+    monkeypatch.setattr(invariant, "_Sigmoid", invariant._SigmoidC)
+    core = BatchedFFFB(5, LOW, HIGH, [0, 1, 2], fused=True)
+    views = _split(core.flat, core)
+    keys = [key for key in linear_weights(core) if key.startswith("value.")]
+    x = torch.randn(3, rows, 5, generator=torch.Generator().manual_seed(0))
 
-    def reference(x, weight, bias):
-        return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+    def through_weights(*weights):
+        return _Heads(core, {**views, **dict(zip(keys, weights, strict=True))}).value(x).sum()
 
-    out, vjp = torch.func.vjp(_linear, x, weight, bias)
-    out_ref, vjp_ref = torch.func.vjp(reference, x, weight, bias)
-    torch.testing.assert_close(out, out_ref)
-    for got, want in zip(vjp(grad), vjp_ref(grad), strict=True):
-        assert got.shape == want.shape
-        torch.testing.assert_close(got, want)
+    _, vjp = torch.func.vjp(through_weights, *(views[key] for key in keys))
+    want = vjp(torch.ones(()))
+    shapes = dict(zip(core.param_names, core.param_shapes, strict=True))
+    probes = {key: torch.zeros(3, rows, shapes[key][0]) for key in keys}
+    recorded = {}
+
+    def through_probes(*given):
+        heads = _Heads(core, views, probes=dict(zip(keys, given, strict=True)))
+        out = heads.value(x).sum()
+        recorded.update(heads.inputs)
+        return out
+
+    _, vjp = torch.func.vjp(through_probes, *probes.values())
+    for key, g, w in zip(keys, vjp(torch.ones(())), want, strict=True):
+        formed = (g.unsqueeze(-1) * recorded[key].unsqueeze(-2)).sum(1)
+        torch.testing.assert_close(formed, w, msg=key)
+    with pytest.raises(ValueError, match="probe"):  # a probe that would broadcast
+        _Heads(core, views, probes={**probes, keys[0]: probes[keys[0]][:, :1]}).value(
+            torch.randn(3, 2, 5)
+        )
 
 
 def _steps(core, steps, rng_seed=0, ends=(), start=0):

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from fffb import FFFBConfig, tail
+from fffb.compiled import linear_weights
 from fffb.method import BatchedFFFB
 
 pytestmark = pytest.mark.skipif(
@@ -53,10 +54,51 @@ def _problem(cfg: FFFBConfig, n: int, seed: int = 0):
     return core, st, g_pg, g_model, coefficients, bc2, size
 
 
-def _reference(core, st, g_pg, g_model, coefficients, bc2, size) -> None:
+def _as_layer_outputs(core, g_pg, g_model, batch: int, seed: int = 1):
+    """The problem's gradients with each linear layer's weight given as the gradients of its
+    output [N, batch, out] and its input [N, batch, in] (random), as the compiled program
+    passes them; returns (g_pg, g_model, inputs)."""
+    gen = torch.Generator().manual_seed(seed)
+    weights = set(linear_weights(core))
+    g_pg, g_model, inputs = list(g_pg), list(g_model), []
+    for k, (name, shape) in enumerate(zip(core.param_names, core.param_shapes, strict=True)):
+        if name not in weights:
+            inputs.append(None)
+            continue
+        n = g_pg[k].shape[0]
+        g_pg[k], g_model[k] = (torch.randn(n, batch, shape[0], generator=gen) * 1e-2
+                               for _ in range(2))  # fmt: skip
+        inputs.append(torch.randn(n, batch, shape[1], generator=gen))
+    return tuple(g_pg), tuple(g_model), inputs
+
+
+def _run(core, st, g_pg, g_model, coefficients, bc2, size, inputs=None) -> None:
+    """fffb.tail.run from per-tensor pieces (packed as the compiled program packs them)."""
+    if inputs is None:
+        return tail.run(core, st, tail.pack(g_pg), tail.pack(g_model), coefficients, bc2, size)
+    rows = tuple(0 if x is None else x.shape[1] for x in inputs)
+    packed = tail.pack([x for x in inputs if x is not None])
+    tail.run(core, st, tail.pack(g_pg), tail.pack(g_model), coefficients, bc2, size, rows,
+             packed)  # fmt: skip
+
+
+def _formed(rows: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """A weight's gradient [N, out * in] from its layer's output gradients and input, summed over
+    the rows in order (the order fffb/tail.c takes)."""
+    g = rows[:, 0, :, None] * x[:, 0, None, :]
+    for b in range(1, rows.shape[1]):
+        g = g + rows[:, b, :, None] * x[:, b, None, :]
+    return g.flatten(1)
+
+
+def _reference(core, st, g_pg, g_model, coefficients, bc2, size, inputs=None) -> None:
     """The tail as torch expressions (what fffb/tail.c computes), in place on ``st``."""
     cfg, numels = core.cfg, core.layout.numels
     col = {key: v[:, None] for key, v in coefficients.items()}
+    if inputs is not None:
+        g_pg, g_model = ([g if x is None else _formed(g, x) for g, x in zip(grads, inputs,
+                                                                             strict=True)]
+                         for grads in (g_pg, g_model))  # fmt: skip
     gp, gm = torch.cat(g_pg, dim=1), torch.cat(g_model, dim=1)
 
     def sums(x, parts):
@@ -119,7 +161,7 @@ def test_the_tail_computes_what_its_torch_expressions_compute(name):
     first moment, the largest difference, measured at 2.9e-6 of it)."""
     core, st, g_pg, g_model, coefficients, bc2, size = _problem(FFFBConfig(**CONFIGS[name]), 3)
     ours, ref = _clone(st), _clone(st)
-    tail.run(core, ours, g_pg, g_model, coefficients, bc2, size)
+    _run(core, ours, g_pg, g_model, coefficients, bc2, size)
     assert not torch.equal(ours["flat"], st["flat"])
     _reference(core, ref, g_pg, g_model, coefficients, bc2, size)
     for key in KEYS:
@@ -133,14 +175,41 @@ def test_the_tail_computes_what_its_torch_expressions_compute(name):
             assert float((ours[key] - ref[key]).abs().max()) <= 1e-5 * scale, key
 
 
+@pytest.mark.parametrize("batch", [1, 2, 3])
+def test_a_weights_gradient_formed_from_its_layers_rows_is_what_torch_forms(batch):
+    """A linear layer's weight given as its output's gradients [N, B, out] and its input
+    [N, B, in] (the compiled program's form): the tail forms the outer products itself and
+    computes what the torch expressions compute from the formed gradients (the element-wise
+    results bit for bit)."""
+    core, st, g_pg, g_model, coefficients, bc2, size = _problem(FFFBConfig(), 3)
+    g_pg, g_model, inputs = _as_layer_outputs(core, g_pg, g_model, batch)
+    ours, ref = _clone(st), _clone(st)
+    _run(core, ours, g_pg, g_model, coefficients, bc2, size, inputs)
+    _reference(core, ref, g_pg, g_model, coefficients, bc2, size, inputs)
+    for key in KEYS:
+        if key in EXACT:
+            assert torch.equal(ours[key], ref[key]), key
+        else:
+            scale = float(ref[key].abs().max())
+            assert float((ours[key] - ref[key]).abs().max()) <= 1e-5 * scale, key
+    # and the same as the formed gradients given whole
+    whole = _clone(st)
+    formed = [tuple(g if x is None else _formed(g, x) for g, x in zip(grads, inputs,
+                                                                       strict=True))
+              for grads in (g_pg, g_model)]  # fmt: skip
+    _run(core, whole, *formed, coefficients, bc2, size)
+    for key in KEYS:
+        assert torch.equal(whole[key], ours[key]), key
+
+
 def test_a_seed_gets_the_same_numbers_alone_and_in_a_batch():
     core, st, g_pg, g_model, coefficients, bc2, size = _problem(FFFBConfig(), 4)
     batch = _clone(st)
-    tail.run(core, batch, g_pg, g_model, coefficients, bc2, size)
+    _run(core, batch, g_pg, g_model, coefficients, bc2, size)
     row = slice(2, 3)
     alone = {key: v[row].clone() for key, v in st.items()}
-    tail.run(core, alone, tuple(g[row] for g in g_pg), tuple(g[row] for g in g_model),
-             {key: v[row] for key, v in coefficients.items()}, bc2[row], size[row])  # fmt: skip
+    _run(core, alone, tuple(g[row] for g in g_pg), tuple(g[row] for g in g_model),
+         {key: v[row] for key, v in coefficients.items()}, bc2[row], size[row])  # fmt: skip
     for key in KEYS:
         assert torch.equal(alone[key], batch[key][row]), key
 
@@ -153,14 +222,14 @@ def test_the_numbers_do_not_depend_on_the_vector_width(monkeypatch, tmp_path):
     problem = _problem(FFFBConfig(), 3)
     core, st = problem[0], problem[1]
     wide = _clone(st)
-    tail.run(core, wide, *problem[2:])
+    _run(core, wide, *problem[2:])
     monkeypatch.setenv("FFFB_CACHE", str(tmp_path))
     baseline = [f for f in tail._flags() if f != "-mavx2"]
     monkeypatch.setattr(tail, "_flags", lambda: baseline)
     tail.library.cache_clear()
     try:
         narrow = _clone(st)
-        tail.run(core, narrow, *problem[2:])
+        _run(core, narrow, *problem[2:])
     finally:
         tail.library.cache_clear()
     assert list(tmp_path.glob("tail-*.so"))
@@ -170,10 +239,27 @@ def test_the_numbers_do_not_depend_on_the_vector_width(monkeypatch, tmp_path):
 
 def test_bad_gradients_are_refused_with_what_is_needed():
     core, st, g_pg, g_model, coefficients, bc2, size = _problem(FFFBConfig(), 2)
-    with pytest.raises(ValueError, match=r"g_pg\[0\]: \[2, \d+\] needed"):
-        tail.run(core, st, (g_pg[0][:1], *g_pg[1:]), g_model, coefficients, bc2, size)
+    gp, gm = tail.pack(g_pg), tail.pack(g_model)
+    with pytest.raises(ValueError, match=r"g_pg: \[2, \d+\] needed"):
+        tail.run(core, st, gp[:, 1:], gm, coefficients, bc2, size)
     with pytest.raises(ValueError, match=r"w_t: \[2, \d+\] needed"):
-        tail.run(core, {**st, "w_t": st["w_t"][:, :-1].contiguous()}, g_pg, g_model,
-                 coefficients, bc2, size)  # fmt: skip
+        tail.run(core, {**st, "w_t": st["w_t"][:, :-1].contiguous()}, gp, gm, coefficients, bc2,
+                 size)  # fmt: skip
     with pytest.raises(ValueError, match="contiguous float32"):
-        tail.run(core, st, (g_pg[0].double(), *g_pg[1:]), g_model, coefficients, bc2, size)
+        tail.run(core, st, gp.double(), gm, coefficients, bc2, size)
+    rows_pg, rows_model, inputs = _as_layer_outputs(core, g_pg, g_model, 2)
+    rows = tuple(0 if x is None else 2 for x in inputs)
+    x = tail.pack([x for x in inputs if x is not None])
+    gp, gm = tail.pack(rows_pg), tail.pack(rows_model)
+    with pytest.raises(ValueError, match=r"g_model: \[2, \d+\] needed"):  # whole gradients
+        tail.run(core, st, gp, tail.pack(g_model), coefficients, bc2, size, rows, x)
+    with pytest.raises(ValueError, match=r"inputs: \[2, \d+\] \(the layers' inputs\) needed"):
+        tail.run(core, st, gp, gm, coefficients, bc2, size, rows, x[:, 1:])
+    with pytest.raises(ValueError, match=r"inputs: .* got None"):
+        tail.run(core, st, gp, gm, coefficients, bc2, size, rows)
+    with pytest.raises(ValueError, match="one entry per tensor"):
+        tail.run(core, st, gp, gm, coefficients, bc2, size, rows[:-1], x)
+    k = rows.index(0)  # not a weight: no layer's rows
+    with pytest.raises(ValueError, match=rf"rows\[{k}\]: 0, or a linear layer's batch"):
+        tail.run(core, st, gp, gm, coefficients, bc2, size,
+                 (*rows[:k], 2, *rows[k + 1 :]), x)  # fmt: skip

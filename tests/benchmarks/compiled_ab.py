@@ -7,8 +7,9 @@ each and their ratio. Interleaving in one process makes the ratio robust to the 
 Run: PYTHONPATH=. python tests/benchmarks/compiled_ab.py OTHER/fffb/compiled.py [--seeds 30]
 [--seconds 80] [--pause PID,PID,...]
 
-Only ``fffb/compiled.py`` is swapped: the rest of ``fffb`` is this checkout's, so the other file
-must fit it (a change confined to that module). Both programs are compiled first (minutes each on
+Only ``fffb/compiled.py`` is swapped, with the ``fffb/tail.py`` (and its ``tail.c``) beside it
+where there is one: the rest of ``fffb`` is this checkout's, so the other files must fit it (a
+change confined to those modules). Both programs are compiled first (minutes each on
 a fresh machine, then inductor's cache); ``--pause`` stops the given processes (SIGSTOP) while
 timing and resumes them after.
 """
@@ -39,6 +40,11 @@ def main(argv=None) -> int:
     spec = importlib.util.spec_from_file_location("fffb_compiled_other", args.other)
     other = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(other)
+    beside = os.path.join(os.path.dirname(args.other), "tail.py")
+    if os.path.isfile(beside):  # that version's C tail (fffb/tail.py and its tail.c) with it
+        spec = importlib.util.spec_from_file_location("fffb_tail_other", beside)
+        other.tail = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(other.tail)
     modules = {"other": other, "this": fffb.compiled}
     n = args.seeds
     steppers = {k: stepper(n, "compiled") for k in modules}
