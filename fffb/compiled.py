@@ -160,7 +160,8 @@ def _update(core, st: dict, inp: dict) -> dict:
     # the weights of the linear layers are constants here; the gradients of their outputs come
     # from a probe on each (_Heads), the other tensors' gradients from vjp
     names, weights = core.param_names, linear_weights(core)
-    others = {name: v for name, v in views.items() if name not in set(weights)}
+    constant = set(weights)
+    others = {name: v for name, v in views.items() if name not in constant}
     shapes = dict(zip(names, core.param_shapes, strict=True))
     rows = _probe_rows(core, s, s1, inp)
     probes = {key: flat.new_zeros(n, rows[key], shapes[key][0]) for key in weights}

@@ -184,9 +184,9 @@ static void outer(int64_t nb, int64_t out, int64_t in, const float *r_pg, const 
  * linear layer's weight [out, in] with out = outs[t]), the gradients of the layer's output,
  * [rows[t], out], with its input [rows[t], in] at columns xoff[t] of xs [n, xsize]: the
  * weight's gradient, sum_b g[b, o] x[b, i] (b in order), is formed here into formed (2
- * numels[t] floats, in cache) and never stored; per-seed coefficients c1, c2 (trace decays), a_src (of e2, or
- * of grad (V + ln pi) without traces), a_model (of grad L_model), a_fix (the MSE value loss's
- * correction of the value tensors' gradient), bc2_sqrt, step_size: [n].
+ * numels[t] floats, in cache) and never stored; per-seed coefficients c1, c2 (trace decays),
+ * a_src (of e2, or of grad (V + ln pi) without traces), a_model (of grad L_model), a_fix (the
+ * MSE value loss's correction of the value tensors' gradient), bc2_sqrt, step_size: [n].
  * target, sigma2: [n, nv]; weight_sum: [n, kv]; counts: [kv]: the t-soft target of the first kv
  * tensors (the value head's, nv elements); tsoft_nu < 0 for the plain soft update; one_tau
  * = 1 - tsoft_tau, nu_1 = tsoft_nu + 1 and one_beta2 = 1 - beta2 (each rounded once from the

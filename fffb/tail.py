@@ -1,18 +1,19 @@
 """The compiled update's element-wise tail as one C function (``fffb/tail.c``): the traces, the
 step's gradient, td-AmsProp and the t-soft target, in one pass per seed and tensor.
 
-Inductor compiles that arithmetic into ~30 passes over the seed batch's [N, P] buffers (the per-
-tensor sums of t-momentum and t-soft split it, and the gradients are gathered into flat rows first);
-it is memory-bound, and the least it can cost is one read of each of the 8 arrays it needs and one
-write of each of the 6 it changes. ``fffb/tail.c`` does that: it walks each seed's tensors one after
-another, takes a tensor's gradients from the tensors the backward pass wrote (no flat copy; a linear
-layer's weight's, an outer product of 1-2 rows, formed from its factors into a row that stays in
-cache, never written to memory), and keeps what t-momentum's second pass needs in a scratch row that
-stays in cache. Its arithmetic is float32 IEEE operations in the order of the Python expressions of
-the eager code it stands for, with no contraction of multiply-adds, and the per-tensor sums are
-taken in a fixed order of its own, so a seed's numbers do not depend on its batch or on the CPU's
-vector width; they differ from the eager path's at float32 rounding (ATen's fused operations,
-``addcmul`` for one, and its sums round in their own order), as the compiled program's do.
+Inductor compiles that arithmetic into ~30 passes over the seed batch's [N, P] buffers (the
+per-tensor sums of t-momentum and t-soft split it, and the gradients are gathered into flat rows
+first); it is memory-bound, and the least it can cost is one read of each of the 8 arrays it needs
+and one write of each of the 6 it changes. ``fffb/tail.c`` does that: it walks each seed's tensors
+one after another, takes a tensor's gradients from the tensors the backward pass wrote (no flat
+copy; a linear layer's weight's, an outer product of 1-2 rows, formed from its factors into a row
+that stays in cache, never written to memory), and keeps what t-momentum's second pass needs in a
+scratch row that stays in cache. Its arithmetic is float32 IEEE operations in the order of the
+Python expressions of the eager code it stands for, with no contraction of multiply-adds, and the
+per-tensor sums are taken in a fixed order of its own, so a seed's numbers do not depend on its
+batch or on the CPU's vector width; they differ from the eager path's at float32 rounding (ATen's
+fused operations, ``addcmul`` for one, and its sums round in their own order), as the compiled
+program's do.
 
 The C file is compiled once per machine with the system's C compiler (``cc``, as inductor uses one
 for the rest of the program), into ``$FFFB_CACHE`` (default ``~/.cache/fffb-bench``), named by the
