@@ -137,6 +137,9 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "ablations-robustness": _ablations("robustness"),
     "sensitivity-early": _sensitivity("sensitivity-early", long=False),
     "sensitivity-cartpole-avx2": _sensitivity("sensitivity-cartpole-avx2", long=True),
+    "sensitivity-cartpole-avx2-compiled": _sensitivity(
+        "sensitivity-cartpole-avx2-compiled", long=True
+    ),
     "collapse-fffb-seed7": _steps("sensitivity-cartpole-fffb-seed7-ep50-58"),
     "late-collapse-traces-off-seed3": _steps(
         "sensitivity-cartpole-fffb-traces-off-seed3-ep160-166", obs=(0,)
