@@ -365,16 +365,16 @@ class CompiledStep:
 
     def __init__(self, core) -> None:
         self.core = core
+        self._tail_rows_of: dict[tuple, tuple] = {}  # the inputs' row counts -> _tail_rows
 
-    def _rows(self, s, s1, inp) -> tuple:
+    def _tail_rows(self, s, s1, inp) -> tuple:
         """Each parameter tensor's batch of rows in :func:`fffb.tail.run`'s packed gradients
         (a linear layer's weight: its layer's; 0: the tensor's own gradient)."""
         key = (s.shape[1], s1.shape[1], inp["ha_feat"].shape[1], inp["hs_feat"].shape[1])
-        if self.__dict__.get("_rows_key") != key:
+        if key not in self._tail_rows_of:
             rows = _probe_rows(self.core, s, s1, inp)
-            self._rows_key = key
-            self._rows_of = tuple(rows.get(name, 0) for name in self.core.param_names)
-        return self._rows_of
+            self._tail_rows_of[key] = tuple(rows.get(name, 0) for name in self.core.param_names)
+        return self._tail_rows_of[key]
 
     def _state(self) -> dict[str, torch.Tensor]:
         c = self.core
@@ -427,7 +427,7 @@ class CompiledStep:
             out = _run(_program(core), st, inp)
             coefficients = {key: out.pop(key) for key in ("c1", "c2", "a_src", "a_model", "a_fix")}
             tail.run(core, st, out.pop("g_pg"), out.pop("g_model"), coefficients,
-                     inp["bc2_sqrt"], inp["step_size"], self._rows(s, s1, inp),
+                     inp["bc2_sqrt"], inp["step_size"], self._tail_rows(s, s1, inp),
                      out.pop("inputs"))  # fmt: skip
         core.temperature.update(out["delta"][:, 0])
         core.base = {"s": s1, "v": out["values"],
